@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from scipy.special import log_ndtr
+
 from app.estimation.geometry import count_wall_crossings
 
 __all__ = ["UwbChannel", "UwbObservation", "WifiChannel", "walls_array"]
@@ -47,6 +49,17 @@ def _as_points(a: np.ndarray, name: str, *, z_default: float) -> np.ndarray:
     if a.shape[1] == 2:
         a = np.column_stack([a, np.full(a.shape[0], z_default)])
     return a
+
+
+def _fourier_field(points: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Unit-variance stationary Gaussian field with a Gaussian covariance, by random Fourier
+    features (Rahimi and Recht 2007): ``sqrt(2 / K) * sum_k cos(w_k . x + b_k)``.
+
+    ``points`` (..., d), ``w`` (K, d) frequencies (already divided by the correlation
+    lengths), ``b`` (K,) phases; returns (...,).
+    """
+    K = b.shape[0]
+    return np.sqrt(2.0 / K) * np.cos(points @ w.T + b).sum(axis=-1)
 
 
 def _crossings(xy_a: np.ndarray, xy_b: np.ndarray, walls_m: np.ndarray) -> np.ndarray:
@@ -81,6 +94,21 @@ class UwbChannel:
     ``los_sigma_m`` (LOS) or ``hypot(los_sigma_m, nlos_sigma_m)`` (NLOS), k = walls crossed
     by the straight tag-anchor path in the floor plane.
 
+    Static multipath (off by default): real ranging errors at a standing tag are mostly a
+    bias that depends on where the tag and the anchor are, not noise that averages out over
+    a window (Dardari et al. 2009, "Ranging with ultrawide bandwidth signals in multipath
+    environments", Proc. IEEE 97(2)). ``static_bias_sigma_m`` adds a zero-mean bias field
+    of that sigma to every link, and ``nlos_static_excess_m`` an exponentially distributed
+    excess of that mean per wall crossed to NLOS links; both are Gaussian fields over (tag
+    position, anchor position) with correlation length ``static_corr_m`` in the tag's
+    position (anchors a few tens of cm apart are independent), fixed by
+    ``environment_seed``, so a survey and a later test at one place see the same bias.
+
+    People (off by default): each range is blocked by a passing body with probability
+    ``body_block_prob``, which adds an exponential excess of mean ``body_excess_m`` and
+    takes ``body_fp_loss_db`` more from the first path than from the total power. A blocked
+    LOS link stays labelled LOS in ``is_nlos`` (the floor plan's view).
+
     Powers: ``rx = rx_power_1m_dbm - 10 * path_loss_exponent * log10(d) - k * rx_wall_loss_db``
     and ``fp = rx - los_fp_gap_db - k * (fp_wall_loss_db - rx_wall_loss_db)``, with
     ``power_sigma_db`` noise on rx and ``los_gap_sigma_db`` / ``nlos_gap_sigma_db`` on the
@@ -104,6 +132,36 @@ class UwbChannel:
     los_gap_sigma_db: float = 0.8
     nlos_gap_sigma_db: float = 2.0
     min_range_m: float = 0.01
+    static_bias_sigma_m: float = 0.0
+    nlos_static_excess_m: float = 0.0
+    static_corr_m: float = 1.0
+    environment_seed: int = 0
+    n_fourier: int = 64
+    body_block_prob: float = 0.0
+    body_excess_m: float = 0.3
+    body_fp_loss_db: float = 6.0
+
+    def static_fields(self, tags_xy_m: np.ndarray, anchors_xy_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n, m) static range bias (m, zero-mean, sigma ``static_bias_sigma_m``) and (n, m)
+        static NLOS excess per wall (m, exponential with mean ``nlos_static_excess_m``),
+        functions of the tag and anchor positions and ``environment_seed`` only."""
+        n, m = tags_xy_m.shape[0], anchors_xy_m.shape[0]
+        if self.static_bias_sigma_m == 0.0 and self.nlos_static_excess_m == 0.0:
+            return np.zeros((n, m)), np.zeros((n, m))
+        env = np.random.default_rng([self.environment_seed, 0xB1A5])
+        K = self.n_fourier
+        scale = np.array([self.static_corr_m, self.static_corr_m, 0.25, 0.25])
+        fields = []
+        for _ in range(2):
+            w = env.standard_normal((K, 4)) / scale
+            b = env.uniform(0.0, 2.0 * np.pi, K)
+            pairs = np.concatenate([np.broadcast_to(tags_xy_m[:, None, :], (n, m, 2)),
+                                    np.broadcast_to(anchors_xy_m[None, :, :], (n, m, 2))], axis=2)
+            fields.append(_fourier_field(pairs, w, b))
+        bias = self.static_bias_sigma_m * fields[0]
+        # Exponential with the given mean from a standard normal u: -mean * log(1 - Phi(u)).
+        excess = -self.nlos_static_excess_m * log_ndtr(-fields[1])
+        return bias, excess
 
     def simulate(
         self,
@@ -138,7 +196,8 @@ class UwbChannel:
         noise = rng.standard_normal((n, m))
         tail = rng.gamma(np.maximum(k, 1), self.nlos_tail_m) * nlos
         sigma = np.where(nlos, np.hypot(self.los_sigma_m, self.nlos_sigma_m), self.los_sigma_m)
-        ranges = true_r + k * self.wall_bias_m + tail + sigma * noise
+        bias, excess = self.static_fields(tags[:, :2], anchors[:, :2])
+        ranges = true_r + k * (self.wall_bias_m + excess) + tail + bias + sigma * noise
         ranges = np.maximum(ranges, self.min_range_m)
 
         d_eff = np.maximum(true_r, 0.3)
@@ -157,6 +216,11 @@ class UwbChannel:
 
         lost = (true_r > self.max_range_m) | (k > self.max_walls)
         lost |= rng.random((n, m)) < self.dropout_prob
+        if self.body_block_prob > 0.0:
+            # Drawn last and only when on, so channels without people keep their draws.
+            blocked = rng.random((n, m)) < self.body_block_prob
+            ranges = ranges + blocked * rng.exponential(self.body_excess_m, (n, m))
+            fp = fp - blocked * self.body_fp_loss_db
         ranges = np.where(lost, np.nan, ranges)
         rx = np.where(lost, np.nan, rx)
         fp = np.where(lost, np.nan, fp)
@@ -204,8 +268,7 @@ class WifiChannel:
         K = self.n_fourier
         w = env.standard_normal((n_aps, K, 2)) / self.shadowing_corr_m
         b = env.uniform(0.0, 2.0 * np.pi, (n_aps, K))
-        phase = np.einsum("nd,akd->nak", xy, w) + b[None]
-        return self.shadowing_sigma_db * np.sqrt(2.0 / K) * np.cos(phase).sum(axis=2)
+        return self.shadowing_sigma_db * np.stack([_fourier_field(xy, w[a], b[a]) for a in range(n_aps)], axis=1)
 
     def simulate(
         self,

@@ -49,6 +49,9 @@ __all__ = [
     "SCENARIOS",
     "CHANNELS",
     "DEFAULT_T0_S",
+    "SEED001_SAMPLES_PER_RANGE",
+    "SEED001_SITES",
+    "SEED001_WINDOWS_PER_RP",
 ]
 
 #: First timestamp of generated lines (epoch seconds, 2025-12-14); lines are spaced after it.
@@ -312,7 +315,22 @@ SCENARIOS: dict[str, Callable[[], dict]] = {
 CHANNELS: dict[str, UwbChannel] = {
     "open_area_100m": UwbChannel(max_range_m=150.0),
     "open_area_100m_nlos": UwbChannel(max_range_m=150.0),
+    # Seed 001's sites: 5 cm of static multipath bias, and people passing (seed 001 §4: "a few"
+    # in the hall, "a greater number" in the lobby) who block 5 % / 20 % of the ranges, each
+    # adding an exponential excess of mean 0.6 m. The lobby, whose stairs hide an ATM and
+    # goods, adds a static NLOS excess of 0.6 m per wall, chosen so that plain LSS on all 8
+    # anchors scores the paper's (Table III: 1.00 / 0.19 / 1.86 m mean / variance / worst;
+    # here 1.02 / 0.24 / 2.15). Nothing else was tuned: Filtered_LSS, WiFi and the
+    # selection are what the model then gives (bench/accuracy.py --only seed001).
+    "los_hall": UwbChannel(static_bias_sigma_m=0.05, body_block_prob=0.05, body_excess_m=0.6),
+    "nlos_lobby": UwbChannel(static_bias_sigma_m=0.05, nlos_static_excess_m=0.6, body_block_prob=0.2,
+                             body_excess_m=0.6),
 }
+#: Seed 001's protocol: a window of this many ranges per anchor per fix (the SVM's input),
+#: and this many surveyed windows per reference point to train on.
+SEED001_SITES = ("los_hall", "nlos_lobby")
+SEED001_SAMPLES_PER_RANGE = 10
+SEED001_WINDOWS_PER_RP = 5
 
 
 # --------------------------------------------------------------------------- site geometry
@@ -405,6 +423,47 @@ def _wifi_survey(d: dict, *, rng, scans_per_rp: int, wifi_channel: WifiChannel, 
     return lines
 
 
+def _uwb_window_survey(d: dict, *, rng, channel: UwbChannel, windows_per_rp: int, samples_per_range: int,
+                       t0_s: float, dt_s: float, tag_id: str) -> list[dict]:
+    """Seed 001's UWB offline phase: at each reference point, ``windows_per_rp``
+    ``uwb_fingerprint`` reports whose ranges carry ``samples_per_range`` samples (the SVMs'
+    windows), with the point's coordinates and zone (primary anchors only)."""
+    site = _Site(d)
+    lines: list[dict] = []
+    t = t0_s
+    for floor in site.floors:
+        anchors = site.anchors_on(floor, role="primary")
+        rps = [rp for rp in d.get("reference_points", []) if rp["floor"] == floor]
+        if len(anchors) < 3 or not rps:
+            continue
+        xy = np.array([[rp["x_m"], rp["y_m"]] for rp in rps], float)
+        zone_ids = site.zone_of(floor, xy)
+        segs, _ = site.walls[floor]
+        k = samples_per_range
+        for i, rp in enumerate(rps):
+            if zone_ids[i] is None:
+                continue
+            tags = np.repeat([[xy[i, 0], xy[i, 1], site.tag_z_m]], windows_per_rp * k, axis=0)
+            obs = channel.simulate(tags, _anchor_xyz(anchors), segs, rng=rng)
+            for w in range(windows_per_rp):
+                ranges = []
+                for j, a in enumerate(anchors):
+                    col = obs.ranges_m[w * k:(w + 1) * k, j]
+                    ok = np.isfinite(col)
+                    if ok.sum() < 2:
+                        continue
+                    ranges.append({"anchor_id": a["id"], "distance_m": _r(col[ok].mean(), 4),
+                                   "samples_m": [_r(v, 4) for v in col[ok]],
+                                   "rx_power_dbm": _r(np.nanmean(obs.rx_power_dbm[w * k:(w + 1) * k, j]), 2),
+                                   "fp_power_dbm": _r(np.nanmean(obs.fp_power_dbm[w * k:(w + 1) * k, j]), 2)})
+                if len(ranges) >= 3:
+                    lines.append({"kind": "uwb_fingerprint", "tag_id": tag_id, "site_id": site.site_id,
+                                  "timestamp": _r(t, 3), "ranges": ranges, "zone": zone_ids[i], "floor": floor,
+                                  "x_m": rp["x_m"], "y_m": rp["y_m"]})
+                    t += dt_s
+    return lines
+
+
 def _floor_walls(d: dict, floor: str) -> list[dict]:
     """The wall dicts of one floor of a deployment."""
     for f in d.get("floors", []):
@@ -422,6 +481,8 @@ def survey_lines(
     channel: UwbChannel | None = None,
     wifi_channel: WifiChannel | None = None,
     scans_per_rp: int = 5,
+    windows_per_rp: int = 0,
+    samples_per_range: int = 10,
     tag_id: str = "surveyor",
     t0_s: float = DEFAULT_T0_S,
     dt_s: float = 0.1,
@@ -437,6 +498,10 @@ def survey_lines(
 
     WiFi: ``scans_per_rp`` ``wifi_fingerprint`` scans at each reference point when the
     floor has APs with positions (survey device: no device offset).
+
+    UWB windows (seed 001, ``windows_per_rp`` > 0): that many ``uwb_fingerprint`` reports at
+    each reference point, each range with ``samples_per_range`` samples, coordinates and zone:
+    the labelled windows seed 001's per-anchor LOS/NLOS SVMs train on.
     """
     if density_per_m2 <= 0:
         raise ValueError(f"Expected density_per_m2 > 0, got {density_per_m2}")
@@ -476,6 +541,10 @@ def survey_lines(
                               "timestamp": _r(t, 3), "distances_m": vec.tolist(), "zone": zone["id"],
                               "floor": zone["floor"], "x_m": _r(xy[i, 0], 4), "y_m": _r(xy[i, 1], 4)})
                 t += dt_s
+    if windows_per_rp > 0:
+        lines += _uwb_window_survey(deployment, rng=rng, channel=channel, windows_per_rp=windows_per_rp,
+                                    samples_per_range=samples_per_range, t0_s=t + 1.0, dt_s=dt_s, tag_id=tag_id)
+        t = lines[-1]["timestamp"] if lines else t
     lines += _wifi_survey(deployment, rng=rng, scans_per_rp=scans_per_rp, wifi_channel=wifi_channel,
                           t0_s=t + 1.0, dt_s=0.5, tag_id=tag_id)
     return lines
@@ -748,14 +817,17 @@ def write_scenario(
     p = out / "deployment.json"
     p.write_text(json.dumps(d, indent=2) + "\n", encoding="utf-8")
     paths["deployment"] = p
-    paths["train"] = write_jsonl(out / "train.jsonl",
-                                 survey_lines(d, density_per_m2=density_per_m2, rng=rng, channel=channel))
-    if n_per_rp is None and name in ("los_hall", "nlos_lobby"):
+    seed001 = name in SEED001_SITES
+    paths["train"] = write_jsonl(out / "train.jsonl", survey_lines(
+        d, density_per_m2=density_per_m2, rng=rng, channel=channel,
+        windows_per_rp=SEED001_WINDOWS_PER_RP if seed001 else 0, samples_per_range=SEED001_SAMPLES_PER_RANGE))
+    if n_per_rp is None and seed001:
         n_per_rp = 30
     t0 = DEFAULT_T0_S + 86_400.0  # a day after the survey
     paths["test"] = write_jsonl(out / "test.jsonl",
                                 test_lines(d, rng=rng, n_per_rp=n_per_rp, n_points=n_points, wifi=wifi,
-                                           channel=channel, t0_s=t0))
+                                           channel=channel, t0_s=t0,
+                                           samples_per_range=SEED001_SAMPLES_PER_RANGE if seed001 else 0))
     has_secondaries = any(a.get("role") == "secondary" for a in d.get("anchors", []))
     if plos_files if plos_files is not None else has_secondaries:
         for plos in (3, 2, 1, 0):

@@ -144,3 +144,68 @@ def test_offline_modules_import_numpy_only():
             "print(','.join(m for m in ('httpx', 'fastapi', 'sqlalchemy', 'pydantic') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == ""
+
+
+# --- static multipath and people (seed 001's sites)
+
+
+def _grid(n: int) -> np.ndarray:
+    g = np.linspace(1.0, 19.0, n)
+    xx, yy = np.meshgrid(g, g)
+    return np.column_stack([xx.ravel(), yy.ravel(), np.ones(xx.size)])
+
+
+def test_static_bias_is_fixed_by_place_not_by_the_call():
+    ch = UwbChannel(dropout_prob=0.0, los_sigma_m=1e-6, static_bias_sigma_m=0.1)
+    tags, anchors = _grid(4), np.array([[0.0, 0.0, 2.0], [20.0, 0.0, 2.0]])
+    a = ch.simulate(tags, anchors, None, rng=np.random.default_rng(1))
+    b = ch.simulate(tags[::-1], anchors, None, rng=np.random.default_rng(2))
+    np.testing.assert_allclose(a.ranges_m, b.ranges_m[::-1], atol=1e-4)
+    # The two anchors see different biases at one place.
+    assert np.abs((a.ranges_m - a.true_ranges_m)[:, 0] - (a.ranges_m - a.true_ranges_m)[:, 1]).max() > 0.05
+
+
+def test_static_bias_has_the_requested_sigma_and_no_mean():
+    ch = UwbChannel(static_bias_sigma_m=0.1)
+    bias, excess = ch.static_fields(_grid(60)[:, :2], np.array([[0.0, 0.0], [20.0, 0.0], [10.0, 20.0]]))
+    assert abs(bias.mean()) < 0.02
+    assert bias.std() == pytest.approx(0.1, rel=0.2)
+    assert (excess == 0).all()
+
+
+def test_static_nlos_excess_is_positive_with_the_requested_mean_per_wall():
+    ch = UwbChannel(dropout_prob=0.0, nlos_static_excess_m=0.6, nlos_tail_m=1e-9, nlos_sigma_m=0.0,
+                    los_sigma_m=1e-6)
+    tags = np.column_stack([np.full(3000, 5.0), np.linspace(-4.0, 4.0, 3000), np.full(3000, 2.0)])
+    one = ch.simulate(tags, ANCHOR, _wall_stack(1), rng=np.random.default_rng(3))
+    two = ch.simulate(tags, ANCHOR, _wall_stack(2), rng=np.random.default_rng(3))
+    ex1 = one.ranges_m[:, 0] - one.true_ranges_m[:, 0] - ch.wall_bias_m
+    ex2 = two.ranges_m[:, 0] - two.true_ranges_m[:, 0] - 2 * ch.wall_bias_m
+    assert (ex1 > -1e-3).all()
+    np.testing.assert_allclose(ex2, 2 * ex1, atol=1e-3)  # the same field, once per wall
+    assert ex1.mean() == pytest.approx(0.6, rel=0.5)  # one correlated field along a 8 m line
+
+
+def test_people_block_the_requested_share_and_weaken_the_first_path():
+    quiet = UwbChannel(dropout_prob=0.0)
+    busy = UwbChannel(dropout_prob=0.0, body_block_prob=0.2, body_excess_m=0.6)
+    tags = _tags_at(5.0, 20_000)
+    a = quiet.simulate(tags, ANCHOR, None, rng=np.random.default_rng(4))
+    b = busy.simulate(tags, ANCHOR, None, rng=np.random.default_rng(4))
+    # Same draws up to the body term (drawn last), so the difference is the body excess.
+    extra = b.ranges_m[:, 0] - a.ranges_m[:, 0]
+    blocked = extra > 0
+    assert blocked.mean() == pytest.approx(0.2, abs=0.01)
+    assert extra[blocked].mean() == pytest.approx(0.6, rel=0.05)
+    gap = (b.rx_power_dbm - b.fp_power_dbm)[:, 0] - (a.rx_power_dbm - a.fp_power_dbm)[:, 0]
+    np.testing.assert_allclose(gap[blocked], busy.body_fp_loss_db)
+    assert not b.is_nlos.any()
+
+
+def test_channels_without_people_or_static_bias_draw_as_before():
+    tags = _grid(5)
+    anchors = np.array([[0.0, 0.0, 2.0], [20.0, 20.0, 2.0]])
+    walls = _wall_stack(2)
+    a = UwbChannel().simulate(tags, anchors, walls, rng=np.random.default_rng(9))
+    b = UwbChannel(body_excess_m=3.0, static_corr_m=7.0).simulate(tags, anchors, walls, rng=np.random.default_rng(9))
+    np.testing.assert_array_equal(a.ranges_m, b.ranges_m)

@@ -42,7 +42,9 @@ class Settings(BaseSettings):
     )
     nlos_classifier: str = Field(
         default="rule",
-        description="rule (the power difference) or diagnostics (the logistic model trained on real labelled ranges).",
+        description="rule (the power difference), diagnostics (the logistic model trained on real labelled ranges) "
+                    "or window_svm (seed 001's per-anchor SVMs on windows of samples_m, trained from the site's "
+                    "survey).",
     )
     nlos_weight: float = Field(default=0.1, gt=0.0, le=1.0, description="Weight of NLOS ranges when fewer than 3 are LOS.")
     max_distance_m: float = Field(default=300.0, gt=0.0, description="Distances above this are refused as absurd.")

@@ -48,7 +48,8 @@ PAPER_FAUL = {
 PAPER_CKNN_3PLOS = {100: 3.45, 12.5: 12.04}
 # Seed 001 Tables II / V: mean, variance, worst (m).
 PAPER_SEED001 = {
-    "los_hall": {"selection": (0.209, 0.051, 0.757), "wifi": (0.900, 1.628, 5.320), "filtered_lss": (0.222, 0.026, 0.665)},
+    "los_hall": {"selection": (0.209, 0.051, 0.757), "wifi": (0.900, 1.628, 5.320), "filtered_lss": (0.222, 0.026, 0.665),
+                 "lss": (0.2086, 0.0204, 0.5995)},
     "nlos_lobby": {"selection": (0.642, 0.253, 2.051), "wifi": (1.440, 2.548, 5.83), "filtered_lss": (0.809, 0.296, 3.702),
                    "lss": (0.996, 0.186, 1.861)},
 }
@@ -106,22 +107,44 @@ def seed000(quick: bool) -> dict:
     return {"rows": rows, "setup": f"simulated 80 m2 flat, {n_points} test points per case, tests fixed across densities"}
 
 
+# Seed 001's rows as the paper ran them (its SVMs on windows of 10 ranges decide LOS, its
+# DNN classifies WiFi scans), then Locus' own choices on the same lines.
+SEED001_ROWS = (
+    ("lss", "lss", "rule", "lss"),
+    ("filtered_lss (window SVM)", "filtered_lss", "window_svm", "filtered_lss"),
+    ("wifi_dnn", "wifi_dnn", "rule", "wifi"),
+    ("selection (window SVM + DNN)", "selection", "window_svm", "selection"),
+    ("filtered_lss (rx - fp rule)", "filtered_lss", "rule", None),
+    ("selection (rx - fp rule + DNN)", "selection", "rule", None),
+    ("wifi (kNN)", "wifi", "rule", None),
+    ("auto", "auto", "rule", None),
+)
+
+
 def seed001(quick: bool) -> dict:
+    from app.config import Settings
+
     out = {}
-    for name, build in (("los_hall", scenarios.los_hall), ("nlos_lobby", scenarios.nlos_lobby)):
-        doc = build()
+    for name in scenarios.SEED001_SITES:
+        doc = scenarios.SCENARIOS[name]()
+        channel = scenarios.CHANNELS[name]
         rng = np.random.default_rng(11)
-        train = scenarios.survey_lines(doc, density_per_m2=2.0, rng=rng)
-        test = scenarios.test_lines(doc, rng=rng, n_per_rp=10 if quick else 30)
+        train = scenarios.survey_lines(doc, density_per_m2=2.0, rng=rng, channel=channel,
+                                       windows_per_rp=scenarios.SEED001_WINDOWS_PER_RP,
+                                       samples_per_range=scenarios.SEED001_SAMPLES_PER_RANGE)
+        test = scenarios.test_lines(doc, rng=rng, n_per_rp=10 if quick else 30, channel=channel,
+                                    samples_per_range=scenarios.SEED001_SAMPLES_PER_RANGE)
         methods = {}
-        for method in ("lss", "filtered_lss", "wifi", "selection", "auto"):
-            s = evaluate(doc, train, test, method=method).summary
+        for label, method, classifier, paper_key in SEED001_ROWS:
+            settings = Settings(database_url="sqlite://", nlos_classifier=classifier)
+            s = evaluate(doc, train, test, method=method, settings=settings).summary
             pp = s["per_point"] or {}
-            paper = PAPER_SEED001[name].get(method)
-            methods[method] = {"mean_m": pp.get("mean_m"), "variance_m2": pp.get("variance_m2"),
-                               "worst_m": pp.get("worst_m"), "n": s["n"], "n_fixed": s["n_fixed"],
-                               "paper": None if paper is None else {"mean_m": paper[0], "variance_m2": paper[1],
-                                                                    "worst_m": paper[2]}}
+            paper = PAPER_SEED001[name].get(paper_key) if paper_key else None
+            methods[label] = {"method": method, "nlos_classifier": classifier,
+                              "mean_m": pp.get("mean_m"), "variance_m2": pp.get("variance_m2"),
+                              "worst_m": pp.get("worst_m"), "n": s["n"], "n_fixed": s["n_fixed"],
+                              "paper": None if paper is None else {"mean_m": paper[0], "variance_m2": paper[1],
+                                                                   "worst_m": paper[2]}}
         out[name] = methods
     return out
 

@@ -52,8 +52,8 @@ def build_site(doc_json: dict, train_lines: list[dict], *, settings: Settings) -
         raise LocusError.from_errors([{**e, "field": f"train{e['field']}"} for e in errors])
     fingerprints = [{"floor": r["floor_id"], "x_m": r["x_m"], "y_m": r["y_m"], "rss": r["rss"],
                      "rp_id": r["rp_id"]} for r in wifi_rows]
-    uwb_prints = [{"zone": r["zone_id"], "distances_m": r["distances_m"], "x_m": r["x_m"], "y_m": r["y_m"]}
-                  for r in uwb_rows]
+    uwb_prints = [{"zone": r["zone_id"], "distances_m": r["distances_m"], "x_m": r["x_m"], "y_m": r["y_m"],
+                   "ranges": r["ranges"]} for r in uwb_rows]
     model = SiteModel.build(doc, wifi_fingerprints=fingerprints, uwb_fingerprints=uwb_prints,
                             wifi_neighbors=settings.wifi_neighbors, default_tag_height_m=settings.default_tag_height_m)
     return doc, model

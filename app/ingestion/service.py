@@ -118,7 +118,8 @@ def uwb_reports(
                     errors.append({"field": f"{where}.distance_m",
                                    "message": f"{r.distance_m} m exceeds the {limit_m} m limit (LOCUS_MAX_DISTANCE_M)"})
                 else:
-                    readings.append(RangeReading(r.anchor_id, r.distance_m, r.rx_power_dbm, r.fp_power_dbm))
+                    readings.append(RangeReading(r.anchor_id, r.distance_m, r.rx_power_dbm, r.fp_power_dbm,
+                                                 tuple(r.samples_m) if r.samples_m else None))
             stored_ranges = [r.model_dump(exclude_none=True) for r in item.ranges]
         else:
             for index, distance_m in enumerate(item.distances_m):

@@ -60,7 +60,7 @@ METHODS = {
     "wifi_rp_knn": "WiFi reference-point classification by a weighted kNN vote",
     "wifi_gauss": "WiFi reference-point classification by per-AP Gaussians, maximum likelihood (seed 002)",
 }
-NLOS_CLASSIFIERS = ("rule", "diagnostics")
+NLOS_CLASSIFIERS = ("rule", "diagnostics", "window_svm")
 RP_METHODS = {"wifi_dnn": "dnn", "wifi_rp_knn": "knn", "wifi_gauss": "gauss"}
 WIFI_ONLY = {"wifi", *RP_METHODS}
 UWB_ONLY = {"uwb", "filtered_lss", "lss", "llse", "wce", "faul", "knn_distance", "fpe"}
@@ -84,8 +84,10 @@ class EngineSettings:
     wifi_fallback_after_s: float = 2.0
     pair_window_s: float = 1.0
     selection_tau: float = 0.8
-    # How ranges with diagnostics are judged: the rx - fp rule (hardware-agnostic), or the
-    # logistic model trained on the Kolakowski ranges (better there, tied to that hardware).
+    # How ranges with diagnostics are judged: the rx - fp rule (hardware-agnostic), the
+    # logistic model trained on the Kolakowski ranges (better there, tied to that hardware),
+    # or seed 001's per-anchor SVMs on windows of ``samples_m`` (trained from the site's
+    # survey; ranges without a window fall back to the rule).
     nlos_classifier: str = "rule"
     # Parameters for "diagnostics" (the document `locus model train-nlos --out` writes); None
     # = the shipped model.
@@ -310,6 +312,35 @@ class MethodEngine:
                 out[i] = estimate
         return out
 
+    def _window_nlos(self, model: SiteModel, floor: FloorModel, reports: list[UwbReport], ranges_m: np.ndarray):
+        """Seed 001's screen where it applies: (n, m) P(NLOS) in {0, 1} from the anchor's SVM
+        for every range carrying a window of ``samples_m`` (NaN elsewhere), and the ranges
+        with each classified window's mean in place of its distance (seed 001: "a LOS
+        window contributes its mean range")."""
+        n, m = ranges_m.shape
+        p_nlos = np.full((n, m), np.nan)
+        svm = model.window_svm
+        if self.settings.nlos_classifier != "window_svm" or svm is None:
+            return p_nlos, ranges_m
+        k = svm.window
+        rows, cols, windows = [], [], []
+        for row, report in enumerate(reports):
+            for reading in report.ranges:
+                where = model.anchor_floor.get(reading.anchor_id)
+                if reading.samples_m is None or len(reading.samples_m) < k or where is None or where[0] != floor.id:
+                    continue
+                rows.append(row)
+                cols.append(where[1])
+                windows.append(reading.samples_m[-k:])
+        if not windows:
+            return p_nlos, ranges_m
+        windows_m = np.array(windows, dtype=float)
+        anchor_ids = np.array([floor.anchor_ids[c] for c in cols], dtype=str)
+        p_nlos[rows, cols] = svm.predict(windows_m, anchor_ids).astype(float)
+        ranges_m = ranges_m.copy()
+        ranges_m[rows, cols] = svm.window_range_m(windows_m)
+        return p_nlos, ranges_m
+
     def _arrays(self, model: SiteModel, floor: FloorModel, reports: list[UwbReport]):
         n, m = len(reports), len(floor.anchor_ids)
         ranges_m = np.full((n, m), np.nan)
@@ -334,6 +365,7 @@ class MethodEngine:
         s = self.settings
         method = s.method
         ranges, rx, fp, heights = self._arrays(model, floor, reports)
+        p_window, window_ranges = self._window_nlos(model, floor, reports, ranges)
         n = len(reports)
         valid = np.isfinite(ranges)
         out = _Emitter(floor, heights, n)
@@ -368,16 +400,18 @@ class MethodEngine:
             self._faul(model, floor, everything, ranges, heights, out)
             rest = np.array([i for i in range(n) if not isinstance(out.items[i], _Estimate)], dtype=int)
             if rest.size:
-                self._screened(floor, ranges[rest], rx[rest], fp[rest], heights[rest], out, rest)
+                self._screened(floor, window_ranges[rest], rx[rest], fp[rest], heights[rest], out, rest,
+                               p_window=p_window[rest])
         else:
-            self._screened(floor, ranges, rx, fp, heights, out, everything)
+            self._screened(floor, window_ranges, rx, fp, heights, out, everything, p_window=p_window)
         return out.items
 
-    def _screened(self, floor: FloorModel, ranges, rx, fp, heights, out: _Emitter, rows: np.ndarray) -> None:
-        """LOS-screened trilateration of ``rows`` (Filtered_LSS with the rule, or the ladder's
-        mitigated screen)."""
+    def _screened(self, floor: FloorModel, ranges, rx, fp, heights, out: _Emitter, rows: np.ndarray, *,
+                  p_window: np.ndarray) -> None:
+        """LOS-screened trilateration of ``rows`` (Filtered_LSS with the rule or seed 001's
+        window SVMs, or the ladder's mitigated screen)."""
         rule_only = self.settings.method in ("filtered_lss", "selection")
-        screened = self._screen(floor, ranges, rx, fp, heights, rule_only=rule_only)
+        screened = self._screen(floor, ranges, rx, fp, heights, rule_only=rule_only, p_window=p_window)
         sol = screened.solution
         los_count = (screened.used_mask & ~screened.nlos_mask).sum(axis=1)
         weak = "lss" if rule_only else "uwb_nlos"
@@ -386,17 +420,21 @@ class MethodEngine:
                  status=sol.status, los_count=los_count, los_only=screened.los_only,
                  quality={"gdop": sol.gdop, "residual_rms_m": sol.residual_rms_m})
 
-    def _screen(self, floor: FloorModel, ranges, rx, fp, heights, *, rule_only: bool):
+    def _screen(self, floor: FloorModel, ranges, rx, fp, heights, *, rule_only: bool, p_window: np.ndarray):
         s = self.settings
+        # Seed 001's SVM decides the ranges that carry a window; the rule the others.
+        window = p_window if np.isfinite(p_window).any() else None
         if rule_only:
             return locate_uwb(floor.anchor_positions_m, ranges, rx_power_dbm=rx, fp_power_dbm=fp,
                               tag_height_m=heights, range_sigma_m=s.range_sigma_m,
-                              power_threshold_db=s.nlos_power_threshold_db, nlos_weight=1.0)
+                              power_threshold_db=s.nlos_power_threshold_db, nlos_weight=1.0,
+                              nlos_probability=window)
         if s.nlos_classifier != "diagnostics":
             # The rule, then NLOS ranges down-weighted: no assumption about this hardware's excess.
             return locate_uwb(floor.anchor_positions_m, ranges, rx_power_dbm=rx, fp_power_dbm=fp,
                               tag_height_m=heights, range_sigma_m=s.range_sigma_m,
-                              power_threshold_db=s.nlos_power_threshold_db, nlos_weight=s.nlos_weight)
+                              power_threshold_db=s.nlos_power_threshold_db, nlos_weight=s.nlos_weight,
+                              nlos_probability=window)
         # The model trained on real labelled ranges, and its learned NLOS excess subtracted
         # (both from the Kolakowski hardware: choose this where the anchors are alike).
         p_nlos = self._classifier.predict_proba(rx, fp, ranges)

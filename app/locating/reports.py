@@ -11,6 +11,8 @@ class RangeReading:
     distance_m: float
     rx_power_dbm: float | None = None
     fp_power_dbm: float | None = None
+    # The ranges this distance summarises (a window of k, seed 001's classifier input).
+    samples_m: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True, slots=True)

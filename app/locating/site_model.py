@@ -9,6 +9,7 @@ import numpy as np
 from app.deployment.schemas import DeploymentDocument
 from app.estimation.faul import DistanceFingerprintKnn, Faul
 from app.estimation.geometry import points_in_polygon
+from app.estimation.los_classifiers import WindowStatisticsSvm
 from app.estimation.wifi import WifiKnn, select_wifi_knn
 from app.estimation.wifi_models import (
     GaussianRpClassifier,
@@ -21,6 +22,12 @@ from app.estimation.wifi_models import (
 RP_CLASSIFIERS = {"dnn": MlpRpClassifier, "knn": KnnRpClassifier, "gauss": GaussianRpClassifier}
 # Below this many scans a cross-validated choice of k / metric / representation is noise.
 MIN_SCANS_TO_SELECT = 60
+# Seed 001's LOS/NLOS windows: k ranges per window (METHODS.md: "statistics of 10 ranges"),
+# and the label of a surveyed window: NLOS when its mean exceeds the true distance by more
+# than this (twice seed 000's ~15 cm through-wall excess: a bias that hurts a fix).
+SVM_WINDOW = 10
+NLOS_LABEL_EXCESS_M = 0.3
+MIN_SVM_WINDOWS = 20
 
 
 @dataclass(frozen=True)
@@ -76,6 +83,9 @@ class SiteModel:
     faul: dict[str, tuple[Faul, tuple[str, ...]]] = field(default_factory=dict)
     distance_knn: dict[str, DistanceFingerprintKnn] = field(default_factory=dict)
     distance_fpe: dict[str, DistanceFingerprintKnn] = field(default_factory=dict)
+    # Seed 001's per-anchor LOS/NLOS SVMs over windows of ranges, from a survey whose
+    # reports carry ``samples_m`` at known positions (None: no such survey).
+    window_svm: WindowStatisticsSvm | None = None
     extras: dict = field(default_factory=dict)
 
     @classmethod
@@ -137,7 +147,43 @@ class SiteModel:
             self.fit_wifi(wifi_fingerprints, n_neighbors=wifi_neighbors)
         if uwb_fingerprints:
             self.fit_uwb(uwb_fingerprints, tag_height_m=tag_height_m)
+            self.fit_window_svm(uwb_fingerprints, tag_height_m=tag_height_m)
         self._pending = None
+
+    def survey_windows(self, fingerprints: list[dict], *, tag_height_m: float = 1.0):
+        """Labelled windows of the survey reports that carry ``samples_m`` at a known position:
+        (w, k) ranges, (w,) NLOS labels, (w,) anchor ids. Longer sample lists give several
+        consecutive windows of ``SVM_WINDOW``; shorter ones none."""
+        k = SVM_WINDOW
+        windows, labels, anchors = [], [], []
+        for f in fingerprints:
+            if f.get("x_m") is None or f.get("y_m") is None or not f.get("ranges"):
+                continue
+            tag = np.array([f["x_m"], f["y_m"], tag_height_m])
+            for r in f["ranges"]:
+                samples = np.asarray(r.get("samples_m") or [], dtype=float)
+                where = self.anchor_floor.get(r["anchor_id"])
+                if samples.size < k or where is None:
+                    continue
+                anchor = self.floors[where[0]].anchor_positions_m[where[1]]
+                true_m = float(np.linalg.norm(anchor - tag))
+                for start in range(0, samples.size - k + 1, k):
+                    window = samples[start:start + k]
+                    windows.append(window)
+                    labels.append(window.mean() - true_m > NLOS_LABEL_EXCESS_M)
+                    anchors.append(r["anchor_id"])
+        if not windows:
+            return np.zeros((0, k)), np.zeros(0, dtype=bool), np.zeros(0, dtype=str)
+        return np.array(windows), np.array(labels), np.array(anchors, dtype=str)
+
+    def fit_window_svm(self, fingerprints: list[dict], *, tag_height_m: float = 1.0) -> None:
+        """Seed 001's offline phase: one SVM per anchor on the survey's labelled windows."""
+        windows, labels, anchors = self.survey_windows(fingerprints, tag_height_m=tag_height_m)
+        if len(windows) < MIN_SVM_WINDOWS:
+            return
+        self.window_svm = WindowStatisticsSvm(window=SVM_WINDOW).fit(windows, labels, anchors)
+        self.extras["window_svm"] = {"windows": int(len(windows)), "nlos_share": round(float(labels.mean()), 3),
+                                     "anchors_with_own_svm": len(self.window_svm.models_)}
 
     def distance_columns(self, floor: FloorModel, vectors: list[list[float]]) -> np.ndarray:
         """FAUL vectors (element i = anchor with index i, 0 = not measured) as (n, m) ranges

@@ -185,6 +185,8 @@ class UwbFingerprint(Base):
     # labelled-fingerprint baselines (seed 000's C-kNN, seed 003's FPE) do.
     x_m: Mapped[float | None] = mapped_column(Float)
     y_m: Mapped[float | None] = mapped_column(Float)
+    # The report's ranges as given (with samples and powers) when it came in that form.
+    ranges: Mapped[list | None] = mapped_column(JSON)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 

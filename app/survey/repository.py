@@ -30,11 +30,12 @@ def wifi_fingerprints(session: Session, site_id: str) -> list[dict]:
 
 def uwb_fingerprints(session: Session, site_id: str) -> list[dict]:
     rows = session.execute(
-        select(UwbFingerprint.zone_id, UwbFingerprint.distances_m, UwbFingerprint.x_m, UwbFingerprint.y_m)
+        select(UwbFingerprint.zone_id, UwbFingerprint.distances_m, UwbFingerprint.x_m, UwbFingerprint.y_m,
+               UwbFingerprint.ranges)
         .where(UwbFingerprint.site_id == site_id)
         .order_by(UwbFingerprint.id)
     )
-    return [{"zone": zone, "distances_m": d, "x_m": x, "y_m": y} for zone, d, x, y in rows]
+    return [{"zone": zone, "distances_m": d, "x_m": x, "y_m": y, "ranges": r} for zone, d, x, y, r in rows]
 
 
 def counts(session: Session, site_id: str) -> tuple[dict[str, int], dict[str, int]]:

@@ -23,6 +23,7 @@ def parse_lines(lines: Iterable[dict], doc: DeploymentDocument) -> tuple[list[di
     floors = {f.id for f in doc.floors}
     zones = {z.id for z in doc.zones}
     indexes = {a.index for a in doc.anchors}
+    index_of = {a.id: a.index for a in doc.anchors}
     aps = {ap.bssid for ap in doc.wifi_aps}
     wifi_rows: list[dict] = []
     uwb_rows: list[dict] = []
@@ -49,12 +50,37 @@ def parse_lines(lines: Iterable[dict], doc: DeploymentDocument) -> tuple[list[di
             if item.zone not in zones:
                 errors.append({"field": f"[{i}].zone", "message": f"unknown zone {item.zone!r}"})
                 continue
+            if item.ranges is not None:
+                vector, error = _ranges_vector(item.ranges, index_of)
+                if error:
+                    errors.append({"field": f"[{i}].ranges{error[0]}", "message": error[1]})
+                    continue
+                uwb_rows.append({"zone_id": item.zone, "distances_m": vector, "x_m": item.x_m, "y_m": item.y_m,
+                                 "ranges": [r.model_dump(exclude_none=True) for r in item.ranges]})
+                continue
             bad = [j for j, d in enumerate(item.distances_m) if d > 0 and j not in indexes]
             if bad:
                 errors.append({"field": f"[{i}].distances_m[{bad[0]}]", "message": f"no anchor with index {bad[0]}"})
                 continue
-            uwb_rows.append({"zone_id": item.zone, "distances_m": item.distances_m, "x_m": item.x_m, "y_m": item.y_m})
+            uwb_rows.append({"zone_id": item.zone, "distances_m": item.distances_m, "x_m": item.x_m, "y_m": item.y_m,
+                             "ranges": None})
     return wifi_rows, uwb_rows, errors
+
+
+def _ranges_vector(ranges, index_of: dict[str, int]) -> tuple[list[float], tuple[str, str] | None]:
+    """The FAUL distance vector of a ``ranges`` report (element i = anchor with index i, 0 =
+    not measured), or the (field suffix, message) of its first bad range."""
+    seen: set[str] = set()
+    for j, r in enumerate(ranges):
+        if r.anchor_id not in index_of:
+            return [], (f"[{j}].anchor_id", f"unknown anchor {r.anchor_id!r}")
+        if r.anchor_id in seen:
+            return [], (f"[{j}].anchor_id", f"anchor {r.anchor_id!r} appears twice in one report")
+        seen.add(r.anchor_id)
+    vector = [0.0] * (max(index_of.values(), default=-1) + 1)
+    for r in ranges:
+        vector[index_of[r.anchor_id]] = r.distance_m
+    return vector, None
 
 
 def import_lines(

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.evaluation.runner import evaluate
+from app.evaluation.runner import build_site, evaluate
 from app.locating.engine import METHODS
 from app.simulation import scenarios
 
@@ -51,3 +51,62 @@ def test_tracking_helps_a_static_tag():
     tracked = evaluate(doc, [], test, method="auto").summary
     raw = evaluate(doc, [], test, method="fused").summary
     assert tracked["rmse_m"] < raw["rmse_m"]
+
+
+@pytest.fixture(scope="module")
+def lobby():
+    """Seed 001's NLOS lobby as the paper ran it: surveyed windows of 10 ranges at each
+    reference point, test fixes carrying their windows."""
+    doc = scenarios.nlos_lobby()
+    channel = scenarios.CHANNELS["nlos_lobby"]
+    rng = np.random.default_rng(5)
+    train = scenarios.survey_lines(doc, density_per_m2=0.5, rng=rng, channel=channel, windows_per_rp=3,
+                                   samples_per_range=10)
+    test = scenarios.test_lines(doc, rng=rng, n_per_rp=4, channel=channel, samples_per_range=10, wifi=False)
+    return doc, train, test
+
+
+def _with(classifier: str):
+    from app.config import Settings
+
+    return Settings(database_url="sqlite://", nlos_classifier=classifier)
+
+
+def test_window_svm_filtered_lss_beats_lss_in_the_lobby(lobby):
+    doc, train, test = lobby
+    lss = evaluate(doc, train, test, method="lss").summary
+    result = evaluate(doc, train, test, method="filtered_lss", settings=_with("window_svm"))
+    svm = result.summary
+    assert svm["mde_m"] < 0.7 * lss["mde_m"], (svm["mde_m"], lss["mde_m"])
+    fixes = [f for f in result.fixes if f is not None]
+    assert sum(bool(f.nlos_anchors) for f in fixes) > 0.5 * len(fixes)
+
+
+def test_window_svm_needs_windows_and_falls_back_to_the_rule_without_them(lobby):
+    doc, train, test = lobby
+    stripped = [{**line, "ranges": [{k: v for k, v in r.items() if k != "samples_m"} for r in line["ranges"]]}
+                if line.get("kind") == "uwb" else line for line in test]
+    rule = evaluate(doc, train, stripped, method="filtered_lss", settings=_with("rule")).summary
+    svm = evaluate(doc, train, stripped, method="filtered_lss", settings=_with("window_svm")).summary
+    assert svm["mde_m"] == pytest.approx(rule["mde_m"])
+    # And the full lines decide differently from the rule: the SVM is in use.
+    with_windows = evaluate(doc, train, test, method="filtered_lss", settings=_with("window_svm")).summary
+    assert with_windows["mde_m"] != pytest.approx(rule["mde_m"])
+
+
+def test_survey_windows_are_labelled_by_their_excess_over_the_true_distance(lobby):
+    from app.locating.site_model import NLOS_LABEL_EXCESS_M, SVM_WINDOW
+
+    doc, train, _ = lobby
+    _doc, model = build_site(doc, train, settings=_with("window_svm"))
+    prints = [{"zone": line["zone"], "distances_m": [], "x_m": line["x_m"], "y_m": line["y_m"],
+               "ranges": line["ranges"]} for line in train if line["kind"] == "uwb_fingerprint" and "ranges" in line]
+    windows, labels, anchors = model.survey_windows(prints)
+    assert windows.shape == (len(anchors), SVM_WINDOW) and 0.1 < labels.mean() < 0.9
+    row = prints[0]
+    reading = row["ranges"][0]
+    floor_id, col = model.anchor_floor[reading["anchor_id"]]
+    true_m = float(np.linalg.norm(model.floors[floor_id].anchor_positions_m[col] - [row["x_m"], row["y_m"], 1.0]))
+    assert labels[0] == (np.mean(reading["samples_m"][:SVM_WINDOW]) - true_m > NLOS_LABEL_EXCESS_M)
+    model.fit_surveys()
+    assert model.window_svm is not None and model.extras["window_svm"]["windows"] == len(windows)

@@ -48,7 +48,8 @@ METHODS = {
                  "else Filtered_LSS",
     "uwb": "LOS-screened UWB only: LOS-only trilateration when >= 3 LOS, else NLOS ranges bias-corrected "
            "and down-weighted",
-    "filtered_lss": "seed 001's Filtered_LSS: rx - fp rule, LOS-only trilateration when >= 3 LOS, else all ranges",
+    "filtered_lss": "seed 001's Filtered_LSS: LOS-only trilateration when >= 3 LOS, else all ranges; LOS by the rx - fp rule, "
+                    "or by seed 001's window SVMs with LOCUS_NLOS_CLASSIFIER=window_svm",
     "lss": "plain range least squares on every range, no screen (seed 001's LSS)",
     "llse": "linearised least squares only (seed 003)",
     "wce": "weighted centroid of the anchors, 1/d weights (seed 003, range-free)",

@@ -53,7 +53,10 @@ class UwbFix:
     ----------
     solution : RangeSolution
         The trilateration of the ranges in ``used_mask`` (NLOS ones down-weighted where
-        ``los_only`` is False).
+        ``los_only`` is False). Its covariance carries the a-posteriori variance factor of
+        that solve (``trilateration.variance_factor``): the residuals of the ranges it used,
+        weighted as they were used. Ranges screened out do not enter it, and the residual
+        screen keeps the subset that fits best, so the factor errs low after a screen.
     used_mask : (n, m) bool
         Ranges that entered the solve.
     nlos_mask : (n, m) bool

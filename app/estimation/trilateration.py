@@ -12,6 +12,9 @@ References
 seed 000 (FAUL): eq. 2 (range-form least squares), eq. 2' (weighted form).
 seed 003: eqs. 5-11 (linearised least squares, LLSE), eq. 18 (weighted centroid, WCE).
 METHODS.md "Physical limit": the CRLB / GDOP of a 2D fix.
+Ghilani, "Adjustment Computations" (6th ed., Wiley 2017): the a-posteriori reference
+variance ``S0^2 = v^T W v / (n - u)`` and error ellipses from it through the F
+distribution (the "Error Ellipse" chapter); see ``variance_factor``.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ __all__ = [
     "llse",
     "solve_ranges",
     "crlb_rmse_2d",
+    "variance_factor",
     "weighted_centroid",
 ]
 
@@ -60,8 +64,9 @@ class RangeSolution:
         Estimated positions. NaN rows where the status is TOO_FEW_RANGES or
         DEGENERATE_GEOMETRY; NOT_CONVERGED rows keep the last iterate.
     covariance_m2 : (n, 3, 3) float
-        Position covariance ``s^2 (J^T W J)^-1``; the z row and column are 0 when z was
-        fixed (2D solve). NaN where the status is not OK or NOT_CONVERGED.
+        Position covariance ``variance_factor * sigma^2 (J^T W J)^-1`` (sigma the assumed
+        unit-weight ``range_sigma_m``); the z row and column are 0 when z was fixed (2D
+        solve). NaN where the status is not OK or NOT_CONVERGED.
     status : (n,) int8
         ``SolveStatus`` values.
     residual_rms_m : (n,) float
@@ -75,6 +80,10 @@ class RangeSolution:
         Gauss-Newton / Levenberg-Marquardt iterations taken.
     dimension : (n,) int8
         2 (z fixed to the tag height) or 3.
+    variance_factor : (n,) float >= 1
+        The a-posteriori scale of the covariance (see ``variance_factor``); 1 where the
+        residuals are consistent with ``range_sigma_m`` or the covariance is the prior's
+        (``covariance="prior"``); NaN where the covariance is NaN.
     """
 
     position_m: np.ndarray
@@ -85,6 +94,7 @@ class RangeSolution:
     n_ranges: np.ndarray
     n_iterations: np.ndarray
     dimension: np.ndarray
+    variance_factor: np.ndarray
 
     @property
     def accuracy_m(self) -> np.ndarray:
@@ -657,6 +667,72 @@ def _store(ev, q, sub, out_ev, out_q):
     return out_ev, out_q
 
 
+# --------------------------------------------------------------------------- covariance scale
+
+
+def variance_factor(
+    weighted_ss_m2: np.ndarray,
+    dof: np.ndarray,
+    *,
+    range_sigma_m: float,
+) -> np.ndarray:
+    """A-posteriori variance factor of a batch of fixes, calibrated for its own uncertainty.
+
+    ``max(1, c(nu) S0^2 / sigma^2)`` where ``S0^2 = sum(w r^2) / nu`` is the a-posteriori
+    variance of unit weight (Ghilani, "Adjustment Computations": the reference variance) on
+    ``nu = n_ranges - n_unknowns`` degrees of freedom, sigma the assumed unit-weight range
+    noise and ``c(nu) = nu / 2 (exp(2 / nu) - 1)`` the (1 - 1/e) quantile of F(2, nu).
+    Equivalently ``max(1, sum(w r^2) (exp(2 / nu) - 1) / (2 sigma^2))``; 1 where nu <= 0.
+
+    Why c(nu). With sigma known, the DRMS circle ``sigma sqrt(tr Q_xy)`` of a Gaussian fix
+    holds 1 - 1/e = 63.2 % of the errors when Q_xy is isotropic (up to 68.3 % as it
+    flattens to a line). With sigma replaced by S0 from nu degrees of freedom the error is
+    Student-t: ``e^T Q_xy^-1 e / (2 S0^2) ~ F(2, nu)`` (Koch, "Parameter Estimation and
+    Hypothesis Testing in Linear Models", 1999, confidence regions; Ghilani, "Error
+    Ellipse": ellipses from the a-posteriori S0 use 2 F(2, nu) where the a-priori sigma uses
+    chi^2(2)). The plain S0 circle would hold only ``1 - (1 + 2/nu)^(-nu/2)``: 42 % at nu = 1,
+    50 % at 2, 58 % at 6. c(nu) (3.19, 1.72, 1.42, 1.19 at nu = 1, 2, 3, 6; -> 1 + 1/nu)
+    restores 63.2 % at every nu; F(2, nu)'s CDF ``1 - (1 + 2x/nu)^(-nu/2)`` gives it in
+    closed form. The horizontal marginal of a 3D fix is F(2, nu) too (nu = n - 3).
+
+    Why the floor at 1 (the assumed sigma is a lower bound, never scaled down): residuals
+    see only the part of the range errors orthogonal to the columns of J; the rest moves
+    the position and leaves no residual. At 1-2 degrees of freedom (3-4 ranges in 2D) a
+    biased (NLOS) set of ranges can fit itself closely, and one small chi^2(1) draw would
+    otherwise shrink the covariance arbitrarily. The price: with the right sigma the factor
+    is a little above 1 (median 1.06 for 8 ranges in 2D, 1.4 for 3) and the DRMS circle
+    holds 71 % (8 ranges) to 80 % (3) rather than 63-68 %; with noise above sigma it holds
+    about 63 % at any nu (``bench/coverage.py``).
+    Shrinking S0^2 towards sigma^2 (a conjugate prior counting sigma as nu0 pseudo-
+    observations) was rejected: at nu = 1 one pseudo-observation halves the inflation a
+    10x noise needs (coverage 40 % instead of 62 %), and residuals already err low.
+
+    Parameters
+    ----------
+    weighted_ss_m2 : (n,) float, ``sum_i w_i r_i^2`` over the used ranges (m^2); NaN passes.
+    dof : (n,) int, ``n_ranges - n_unknowns`` (2 in 2D, 3 in 3D).
+    range_sigma_m : float > 0, the assumed range noise of weight 1.
+
+    Returns
+    -------
+    factor : (n,) float >= 1, NaN where ``weighted_ss_m2`` is NaN.
+    """
+    sigma = _check_positive(range_sigma_m, "range_sigma_m")
+    ss = np.asarray(weighted_ss_m2, dtype=float)
+    nu = np.asarray(dof, dtype=float)
+    if ss.shape != nu.shape:
+        raise ValueError(
+            f"Expected weighted_ss_m2 and dof of the same shape, got {ss.shape} and {nu.shape}"
+        )
+    if (ss < 0).any():
+        raise ValueError(f"Expected weighted_ss_m2 >= 0, got minimum {np.nanmin(ss)}")
+    redundant = nu > 0
+    with np.errstate(over="ignore"):
+        c_over_nu = 0.5 * np.expm1(2.0 / np.where(redundant, nu, 1.0))
+    factor = np.where(redundant, np.maximum(1.0, ss * c_over_nu / sigma**2), 1.0)
+    return np.where(np.isnan(ss), np.nan, factor)
+
+
 def solve_ranges(
     anchor_positions_m: np.ndarray,
     ranges_m: np.ndarray,
@@ -670,6 +746,7 @@ def solve_ranges(
     initial_position_m: np.ndarray | None = None,
     max_iterations: int = 25,
     tolerance_m: float = 1e-6,
+    covariance: Literal["posterior", "prior"] = "posterior",
 ) -> RangeSolution:
     """Nonlinear least-squares trilateration of a batch of reports (seed 000 eqs. 2, 2').
 
@@ -698,15 +775,19 @@ def solve_ranges(
         Starting points; None (or NaN rows) starts from LLSE.
     max_iterations : int >= 1
     tolerance_m : float > 0, step length that ends the iteration.
+    covariance : "posterior" or "prior"
+        "posterior": ``variance_factor * range_sigma_m^2 (J^T W J)^-1``, the a-posteriori
+        factor from the residuals (>= 1; calibrated so the DRMS circle holds ~63 % of the
+        errors when the ranges are noisier than assumed). "prior":
+        ``range_sigma_m^2 (J^T W J)^-1`` (the CRLB at the fix). Positions do not depend on it.
 
     Returns
     -------
     RangeSolution
         Statuses: TOO_FEW_RANGES (< 3 ranges in 2D, < 4 in 3D); DEGENERATE_GEOMETRY
         (anchors collinear in xy (2D) or coplanar (3D), or cond(J^T W J) > 1e10);
-        NOT_CONVERGED (the last iterate is returned). Covariance ``s^2 (J^T W J)^-1`` with
-        ``s^2 = max(range_sigma_m^2, sum(w r^2) / (n_ranges - n_params))`` when
-        n_ranges > n_params, else ``range_sigma_m^2``.
+        NOT_CONVERGED (the last iterate is returned). W are the weights (IRLS weights
+        ``w rho'`` for a robust loss, which also weight the residual sum of squares).
     """
     anchors = _as_anchors(anchor_positions_m)
     ranges = _as_ranges(ranges_m, anchors.shape[0])
@@ -722,6 +803,8 @@ def solve_ranges(
     tol = _check_positive(tolerance_m, "tolerance_m")
     if int(max_iterations) < 1:
         raise ValueError(f"Expected max_iterations >= 1, got {max_iterations}")
+    if covariance not in ("posterior", "prior"):
+        raise ValueError(f"Expected covariance in ('posterior', 'prior'), got {covariance!r}")
     p0 = None
     if initial_position_m is not None:
         p0 = np.asarray(initial_position_m, dtype=float)
@@ -741,6 +824,7 @@ def solve_ranges(
     cov = np.full((n, 3, 3), np.nan)
     gdop = np.full(n, np.nan)
     rms = np.full(n, np.nan)
+    factor = np.full(n, np.nan)
     n_iter = np.zeros(n, dtype=np.int64)
     status_out = status.copy()
     anc = tuple(np.ascontiguousarray(anchors[:, i : i + 1]) for i in range(3))  # (m, 1)
@@ -755,9 +839,10 @@ def solve_ranges(
                 out = _solve_chunk(
                     anchors, anc, ranges[rows], used[rows], w[rows], d[rows], height[rows],
                     None if p0 is None else p0[rows], three, n_ranges[rows],
-                    loss, scale, sigma, max_iterations, tol,
+                    loss, scale, sigma, max_iterations, tol, covariance == "posterior",
                 )
-                position[rows], cov[rows], status_out[rows], gdop[rows], rms[rows], n_iter[rows] = out
+                (position[rows], cov[rows], status_out[rows], gdop[rows], rms[rows],
+                 n_iter[rows], factor[rows]) = out
 
     return RangeSolution(
         position_m=position,
@@ -768,11 +853,12 @@ def solve_ranges(
         n_ranges=n_ranges.astype(np.int64),
         n_iterations=n_iter,
         dimension=np.where(three_d, 3, 2).astype(np.int8),
+        variance_factor=factor,
     )
 
 
 def _solve_chunk(anchors, anc, ranges, used, w, d, height, p0, three, n_ranges,
-                 loss, scale, sigma, max_iterations, tol):
+                 loss, scale, sigma, max_iterations, tol, posterior):
     """Start, iterate and finish one chunk of OK reports of one dimension."""
     c = ranges.shape[0]
     three_d = np.full(c, three)
@@ -781,7 +867,7 @@ def _solve_chunk(anchors, anc, ranges, used, w, d, height, p0, three, n_ranges,
     (px, py, pz), ev, n_iter, converged = _lm_chunk(
         anc, p, dT, wT, not three, loss, scale, max_iterations, tol
     )
-    return _finish(px, py, pz, ev, wT, three, converged, n_ranges, n_iter, sigma)
+    return _finish(px, py, pz, ev, wT, three, converged, n_ranges, n_iter, sigma, posterior)
 
 
 def _starting_points(anchors, ranges, used, height, three_d, p0):
@@ -810,7 +896,7 @@ def _starting_points(anchors, ranges, used, height, three_d, p0):
     return p
 
 
-def _finish(px, py, pz, ev, wT, three, converged, n_ranges, n_iter, sigma):
+def _finish(px, py, pz, ev, wT, three, converged, n_ranges, n_iter, sigma, posterior):
     """Statuses, covariance, DOP and residuals of one chunk at its last iterate."""
     c = px.size
     rw = wT if ev.rw is None else ev.rw
@@ -826,16 +912,18 @@ def _finish(px, py, pz, ev, wT, three, converged, n_ranges, n_iter, sigma):
     status[(status == SolveStatus.OK) & ~converged] = SolveStatus.NOT_CONVERGED
     solved = (status == SolveStatus.OK) | (status == SolveStatus.NOT_CONVERGED)
 
-    dof = n_ranges - (3 if three else 2)
     r2 = ev.r**2
-    ss = _sum0(rw, r2)
-    s2 = np.maximum(np.where(dof > 0, ss / np.maximum(dof, 1), 0.0), sigma**2)
+    if posterior:
+        factor = variance_factor(_sum0(rw, r2), n_ranges - (3 if three else 2), range_sigma_m=sigma)
+    else:
+        factor = np.ones(c)
     one = 0.0 if three else 1.0  # unit z diagonal for 2D rows; their z row/col is zeroed
     fz = 1.0 if three else 0.0
     (cxx, cxy, cxz, cyy, cyz, czz), _ = _inv_sym3((H[0], H[1], H[2], H[3], H[4], H[5] + one))
     cov = _stack_sym3((cxx, cxy, cxz * fz, cyy, cyz * fz, czz * fz))
-    cov *= s2[:, None, None]
+    cov *= (sigma**2 * factor)[:, None, None]
     cov[~solved] = np.nan
+    factor[~solved] = np.nan
 
     usedT = wT > 0  # = used.T (w is 0 where a range is not used)
     ev_unit = _Evaluation.__new__(_Evaluation)
@@ -850,7 +938,7 @@ def _finish(px, py, pz, ev, wT, three, converged, n_ranges, n_iter, sigma):
     position = np.column_stack([px, py, pz])
     position[~solved] = np.nan
     rms[~solved] = np.nan
-    return position, cov, status, gdop, rms, n_iter
+    return position, cov, status, gdop, rms, n_iter, factor
 
 
 # --------------------------------------------------------------------------- bounds, WCE

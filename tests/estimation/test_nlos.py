@@ -121,3 +121,41 @@ def test_locate_uwb_falls_back_to_down_weighted_nlos_when_fewer_than_three_los()
     assert np.all(fix.solution.status == SolveStatus.OK)
     err = np.linalg.norm(fix.solution.position_m[:, :2] - tags[:, :2], axis=1)
     assert err.max() < 0.3
+
+
+def test_locate_uwb_covariance_covers_like_a_gaussian_when_ranges_are_noisier_than_sigma():
+    """The solve's a-posteriori factor reaches the screened fixes: ranges 10x noisier than
+    range_sigma_m still give a DRMS circle holding ~63 % of the errors (1 - 1/e)."""
+    n = 6000
+    tags = tags_in_room(n, seed=38)
+    ranges = noisy_ranges(SIX, tags, sigma_m=0.35, seed=39)
+    bad = np.random.default_rng(40).integers(0, 6, n)
+    ranges[np.arange(n), bad] += 1.0
+    rx = np.full_like(ranges, -80.0)
+    fp = np.full_like(ranges, -81.0)
+    fp[np.arange(n), bad] = -95.0
+    fix = locate_uwb(SIX, ranges, rx_power_dbm=rx, fp_power_dbm=fp, range_sigma_m=0.035)
+    sol = fix.solution
+    assert fix.los_only.all() and sol.ok.mean() > 0.99
+    assert np.median(sol.variance_factor[sol.ok]) > 50
+    err = np.linalg.norm(sol.position_m[:, :2] - tags[:, :2], axis=1)
+    assert 0.60 <= np.mean(err[sol.ok] <= sol.accuracy_m[sol.ok]) <= 0.67
+
+
+def test_locate_uwb_fallback_covariance_grows_with_the_down_weighted_nlos_bias():
+    tags = tags_in_room(300, seed=41)
+    ranges = noisy_ranges(SIX, tags, seed=42)
+    ranges[:, 4:] = np.nan  # 4 ranges, 2 of them NLOS: the weighted fallback
+    rx = np.full_like(ranges, -80.0)
+    fp = np.full_like(ranges, -81.0)
+    fp[:, [0, 1]] = -95.0
+    clean = locate_uwb(SIX, ranges, rx_power_dbm=rx, fp_power_dbm=fp, range_sigma_m=0.035)
+    biased_ranges = ranges.copy()
+    biased_ranges[:, [0, 1]] += [1.5, 0.3]  # NLOS, biased long and unequally
+    biased = locate_uwb(SIX, biased_ranges, rx_power_dbm=rx, fp_power_dbm=fp, range_sigma_m=0.035)
+    assert not biased.los_only.any()
+    assert np.median(clean.solution.variance_factor) < 1.5
+    assert np.median(biased.solution.variance_factor) > 10
+    err = np.linalg.norm(biased.solution.position_m[:, :2] - tags[:, :2], axis=1)
+    unscaled = biased.solution.accuracy_m / np.sqrt(biased.solution.variance_factor)
+    assert np.mean(err <= biased.solution.accuracy_m) > np.mean(err <= unscaled) + 0.3

@@ -8,6 +8,7 @@ from typing import Callable
 import numpy as np
 import pytest
 from scipy.optimize import least_squares
+from scipy.stats import f as f_distribution
 
 from app.estimation import (
     SolveStatus,
@@ -16,6 +17,7 @@ from app.estimation import (
     solve_ranges,
     weighted_centroid,
 )
+from app.estimation.trilateration import variance_factor
 from tests.estimation.factories import (
     LOS_SIGMA_M,
     ROOM_ANCHORS_3D_M,
@@ -200,8 +202,8 @@ def test_covariance_is_honest_and_grows_with_residuals():
     ranges = noisy_ranges(ROOM_ANCHORS_M, tags, seed=15)
     sol = solve_ranges(ROOM_ANCHORS_M, ranges, range_sigma_m=LOS_SIGMA_M)
     err2 = np.sum((sol.position_m[:, :2] - tags[:, :2]) ** 2, axis=1)
-    # s^2 = max(sigma^2, residual variance) errs on the safe side: the predicted variance
-    # is not below the empirical one, and not far above it.
+    # The a-posteriori factor is >= 1 and errs on the safe side: the predicted variance is
+    # not below the empirical one, and not far above it.
     ratio = np.mean(sol.accuracy_m**2) / np.mean(err2)
     assert 1.0 <= ratio <= 1.4, ratio
     biased = ranges.copy()
@@ -209,6 +211,128 @@ def test_covariance_is_honest_and_grows_with_residuals():
     worse = solve_ranges(ROOM_ANCHORS_M, biased, range_sigma_m=LOS_SIGMA_M)
     assert np.median(worse.accuracy_m) > 2 * np.median(sol.accuracy_m)
     assert np.median(worse.residual_rms_m) > 5 * np.median(sol.residual_rms_m)
+
+
+# --------------------------------------------------------------------------- variance factor
+
+GAUSSIAN_DRMS_COVERAGE = 1 - np.exp(-1)  # isotropic 2D Gaussian (68.3 % as it flattens)
+
+
+def _coverage(sol, tags) -> float:
+    err = np.linalg.norm(sol.position_m[:, :2] - tags[:, :2], axis=1)
+    return float(np.mean(err[sol.ok] <= sol.accuracy_m[sol.ok]))
+
+
+def _keep_random(ranges, n_keep, *, seed):
+    """Each report keeps n_keep random ranges (a different subset per report)."""
+    keep = np.argsort(np.random.default_rng(seed).random(ranges.shape), axis=1) < n_keep
+    return np.where(keep, ranges, np.nan)
+
+
+def test_variance_factor_is_the_f_quantile_scale_floored_at_one():
+    dof = np.array([1, 2, 3, 6, 50])
+    sigma = 0.05
+    # S0^2 = sigma^2 exactly: the factor is c(nu), the F(2, nu) quantile at 1 - 1/e.
+    factor = variance_factor(dof * sigma**2, dof, range_sigma_m=sigma)
+    np.testing.assert_allclose(factor, f_distribution.ppf(GAUSSIAN_DRMS_COVERAGE, 2, dof), rtol=1e-9)
+    np.testing.assert_allclose(factor[:4], [3.1945, 1.7183, 1.4216, 1.1868], atol=1e-4)
+    big = variance_factor(dof * (10 * sigma) ** 2, dof, range_sigma_m=sigma)
+    np.testing.assert_allclose(big, 100 * factor, rtol=1e-12)
+    # Residuals below the assumed noise never make a fix more confident; no redundancy, 1.
+    assert variance_factor(np.array([1e-8, 0.3, np.nan]), np.array([4, 0, 2]),
+                           range_sigma_m=sigma).tolist()[:2] == [1.0, 1.0]
+    assert np.isnan(variance_factor(np.array([np.nan]), np.array([2]), range_sigma_m=sigma)[0])
+
+
+@pytest.mark.parametrize("n_keep", [8, 4, 3])
+def test_covariance_covers_like_a_gaussian_when_noise_is_10x_sigma(n_keep):
+    n = 8000
+    tags = tags_in_room(n, seed=40 + n_keep)
+    ranges = _keep_random(noisy_ranges(ROOM_ANCHORS_M, tags, sigma_m=10 * LOS_SIGMA_M,
+                                       seed=50 + n_keep), n_keep, seed=60 + n_keep)
+    sol = solve_ranges(ROOM_ANCHORS_M, ranges, dimension="2d", range_sigma_m=LOS_SIGMA_M)
+    assert sol.ok.mean() > 0.85  # 3 anchors on one wall are collinear (degenerate)
+    assert np.median(sol.variance_factor[sol.ok]) > 50  # ~100 (the noise ratio squared)
+    # Without the F quantile the S0 circle would hold 58 % (8 ranges) down to 42 % (3).
+    assert 0.60 <= _coverage(sol, tags) <= 0.67
+
+
+def test_covariance_covers_like_a_gaussian_in_3d():
+    n = 8000
+    tags = tags_in_room(n, seed=44)
+    ranges = noisy_ranges(ROOM_ANCHORS_3D_M, tags, sigma_m=10 * LOS_SIGMA_M, seed=45)
+    sol = solve_ranges(ROOM_ANCHORS_3D_M, ranges, dimension="3d", range_sigma_m=LOS_SIGMA_M)
+    assert (sol.dimension == 3).all()
+    assert 0.60 <= _coverage(sol, tags) <= 0.67
+
+
+def test_variance_factor_stays_near_one_when_the_noise_matches_sigma():
+    n = 8000
+    tags = tags_in_room(n, seed=46)
+    ranges = noisy_ranges(ROOM_ANCHORS_M, tags, seed=47)
+    sol = solve_ranges(ROOM_ANCHORS_M, ranges, dimension="2d", range_sigma_m=LOS_SIGMA_M)
+    assert np.all(sol.variance_factor[sol.ok] >= 1.0)
+    assert np.median(sol.variance_factor) < 1.15
+    prior = solve_ranges(ROOM_ANCHORS_M, ranges, dimension="2d", range_sigma_m=LOS_SIGMA_M,
+                         covariance="prior")
+    assert 0.60 <= _coverage(prior, tags) <= 0.67  # the prior is right here ...
+    assert 0.63 <= _coverage(sol, tags) <= 0.75  # ... and the floor at 1 errs a little safe
+
+
+def test_weights_set_the_noise_the_factor_expects():
+    """A weight w means sigma / sqrt(w): ranges that noisy leave the factor near 1."""
+    n = 4000
+    tags = tags_in_room(n, seed=48)
+    weights = np.tile([3.0, 3, 3, 1, 1, 1, 3, 1], (n, 1))
+    noise = np.random.default_rng(49).normal(0.0, LOS_SIGMA_M / np.sqrt(weights))
+    ranges = true_ranges(ROOM_ANCHORS_M, tags) + noise
+    sol = solve_ranges(ROOM_ANCHORS_M, ranges, weights=weights, dimension="2d",
+                       range_sigma_m=LOS_SIGMA_M)
+    assert np.median(sol.variance_factor) < 1.15
+    assert 0.63 <= _coverage(sol, tags) <= 0.75
+
+
+def test_variance_factor_changes_covariances_only():
+    tags = tags_in_room(300, seed=51)
+    ranges = noisy_ranges(ROOM_ANCHORS_M, tags, sigma_m=0.3, seed=52)
+    ranges = _keep_random(ranges, 5, seed=53)
+    kwargs = dict(range_sigma_m=LOS_SIGMA_M)
+    for loss in ("linear", "huber"):
+        post = solve_ranges(ROOM_ANCHORS_M, ranges, loss=loss, **kwargs)
+        prior = solve_ranges(ROOM_ANCHORS_M, ranges, loss=loss, covariance="prior", **kwargs)
+        assert np.array_equal(post.position_m, prior.position_m)
+        assert np.array_equal(post.status, prior.status)
+        assert np.array_equal(post.n_iterations, prior.n_iterations)
+        np.testing.assert_allclose(
+            post.covariance_m2, prior.covariance_m2 * post.variance_factor[:, None, None], rtol=1e-12
+        )
+        assert np.all(prior.variance_factor == 1.0)
+        assert np.median(post.variance_factor) > 10
+
+
+def test_variance_factor_of_masked_rows_follows_each_rows_redundancy():
+    n = 60
+    tags = tags_in_room(n, seed=54)
+    ranges = noisy_ranges(ROOM_ANCHORS_M, tags, sigma_m=0.2, seed=55)
+    n_keep = np.random.default_rng(56).integers(3, 9, n)
+    for row in range(n):
+        ranges[row] = _keep_random(ranges[row : row + 1], n_keep[row], seed=row)[0]
+    ranges[0, 2:] = np.nan  # two ranges: too few
+    ranges[1] = np.nan  # none at all
+    sol = solve_ranges(ROOM_ANCHORS_M, ranges, dimension="2d", range_sigma_m=LOS_SIGMA_M)
+    assert sol.status[:2].tolist() == [SolveStatus.TOO_FEW_RANGES] * 2
+    ok = sol.ok
+    assert ok.sum() > 50  # the rest: 3 anchors on one wall (degenerate)
+    assert np.isnan(sol.variance_factor[~ok]).all() and np.isnan(sol.covariance_m2[~ok]).all()
+    ss = sol.residual_rms_m**2 * sol.n_ranges  # unit weights
+    nu = np.maximum(sol.n_ranges - 2, 1)
+    expected = np.maximum(1.0, ss * np.expm1(2.0 / nu) / (2 * LOS_SIGMA_M**2))
+    np.testing.assert_allclose(sol.variance_factor[ok], expected[ok], rtol=1e-9)
+    assert len(set(sol.n_ranges[ok].tolist())) == 6  # every redundancy from 1 to 6
+    for row in np.flatnonzero(ok)[:5]:  # the batch gives every row what it would get alone
+        alone = solve_ranges(ROOM_ANCHORS_M, ranges[row : row + 1], dimension="2d",
+                             range_sigma_m=LOS_SIGMA_M)
+        np.testing.assert_allclose(alone.variance_factor[0], sol.variance_factor[row], rtol=1e-6)
 
 
 def test_gdop_times_sigma_is_the_2d_crlb():
@@ -274,6 +398,10 @@ def test_llse_without_tag_height_on_coplanar_anchors_leaves_z_unobservable():
         (lambda: solve_ranges(ROOM_ANCHORS_M, np.ones((1, 8)), loss="cauchy"), "loss"),
         (lambda: solve_ranges(ROOM_ANCHORS_M, np.ones((1, 8)), dimension="4d"), "dimension"),
         (lambda: solve_ranges(ROOM_ANCHORS_M, np.ones((2, 8)), tag_height_m=[1, 2, 3]), "tag_height_m"),
+        (lambda: solve_ranges(ROOM_ANCHORS_M, np.ones((1, 8)), covariance="fixed"), "covariance"),
+        (lambda: variance_factor(np.ones(2), np.ones(3), range_sigma_m=0.1), "dof"),
+        (lambda: variance_factor(-np.ones(2), np.ones(2), range_sigma_m=0.1), "weighted_ss_m2"),
+        (lambda: variance_factor(np.ones(2), np.ones(2), range_sigma_m=0.0), "range_sigma_m"),
         (lambda: crlb_rmse_2d(ROOM_ANCHORS_M, np.ones((1, 3)), range_sigma_m=0), "range_sigma_m"),
     ],
 )

@@ -30,9 +30,11 @@ class Settings(BaseSettings):
         default=None,
         description="A retrained NLOS model (`locus model train-nlos --out FILE`) for `diagnostics`; unset = the shipped one.",
     )
-    selection_tau: float = Field(
-        default=0.8, ge=0.0, le=1.0,
-        description="Seed 001's threshold: `selection` takes WiFi when its predicted point's CV accuracy exceeds it.",
+    selection_tau: float | None = Field(
+        default=None, ge=0.0, le=1.0,
+        description="Seed 001's threshold: `selection` takes WiFi when its predicted point's CV accuracy exceeds it; "
+                    "unset = chosen per site, the tau that minimises the selection's mean error on the survey "
+                    "(0.8 where the survey has no located UWB reports).",
     )
     auto_register_tags: bool = Field(default=True, description="Register an unknown tag on the site its first report names.")
     default_tag_height_m: float = Field(default=1.0, ge=0.0, le=10.0, description="Height of tags that do not give theirs.")

@@ -137,10 +137,13 @@ def seed001(quick: bool) -> dict:
         methods = {}
         for label, method, classifier, paper_key in SEED001_ROWS:
             settings = Settings(database_url="sqlite://", nlos_classifier=classifier)
-            s = evaluate(doc, train, test, method=method, settings=settings).summary
+            result = evaluate(doc, train, test, method=method, settings=settings)
+            s = result.summary
             pp = s["per_point"] or {}
             paper = PAPER_SEED001[name].get(paper_key) if paper_key else None
+            taus = {f.quality.get("selection_tau") for f in result.fixes if f is not None and "selection_tau" in f.quality}
             methods[label] = {"method": method, "nlos_classifier": classifier,
+                              "selection_tau": taus.pop() if len(taus) == 1 else None,
                               "mean_m": pp.get("mean_m"), "variance_m2": pp.get("variance_m2"),
                               "worst_m": pp.get("worst_m"), "n": s["n"], "n_fixed": s["n_fixed"],
                               "paper": None if paper is None else {"mean_m": paper[0], "variance_m2": paper[1],

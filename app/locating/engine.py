@@ -36,7 +36,8 @@ from app.estimation.trilateration import (
     solve_ranges,
     weighted_centroid,
 )
-from app.locating.reports import Fix, Report, UwbReport, WifiScanReport, ZoneEvent
+from app.estimation.wifi_models import choose_tau
+from app.locating.reports import Fix, RangeReading, Report, UwbReport, WifiScanReport, ZoneEvent
 from app.locating.site_model import FloorModel, SiteModel
 
 # What ``method`` selects (per server with LOCUS_METHOD, per run with ``locus eval --method``).
@@ -73,6 +74,10 @@ EXCLUDED_UWB = "method_excludes_uwb"
 EXCLUDED_WIFI = "method_excludes_wifi"
 SUPERSEDED = "uwb_preferred"
 NOT_SCORED = frozenset({EXCLUDED_UWB, EXCLUDED_WIFI, SUPERSEDED})
+# Seed 001 leaves tau open; this is the threshold where a site's survey cannot choose one.
+DEFAULT_SELECTION_TAU = 0.8
+# Fewer paired survey scans than this choose nothing.
+MIN_TAU_PAIRS = 10
 
 
 @dataclass(frozen=True)
@@ -84,7 +89,8 @@ class EngineSettings:
     nlos_weight: float = 0.1
     wifi_fallback_after_s: float = 2.0
     pair_window_s: float = 1.0
-    selection_tau: float = 0.8
+    # None: chosen per site from its survey (``MethodEngine.selection_tau``).
+    selection_tau: float | None = None
     # How ranges with diagnostics are judged: the rx - fp rule (hardware-agnostic), the
     # logistic model trained on the Kolakowski ranges (better there, tied to that hardware),
     # or seed 001's per-anchor SVMs on windows of ``samples_m`` (trained from the site's
@@ -286,7 +292,9 @@ class MethodEngine:
                 estimates[i] = estimate
             for i, estimate in zip(wifi, self._wifi_estimates(model, [reports[i] for i in wifi])):
                 estimates[i] = estimate
-        chosen = self._choose(reports, estimates)
+        taus = {site_id: self.selection_tau(model)["tau"] for site_id, model in models.items()
+                if self.settings.method == "selection"}
+        chosen = self._choose(reports, estimates, taus)
         if self.settings.tracking:
             chosen = self._track(reports, chosen, models)
         return self._finish(reports, chosen, models)
@@ -299,19 +307,23 @@ class MethodEngine:
         if self.settings.method in WIFI_ONLY:
             return [EXCLUDED_UWB] * len(reports)
         out: list[_Estimate | str] = ["no_anchor_on_floor"] * len(reports)
-        by_floor: dict[str, list[int]] = {}
-        for i, report in enumerate(reports):
-            floors = [model.anchor_floor[r.anchor_id][0] for r in report.ranges if r.anchor_id in model.anchor_floor]
-            if floors:
-                # The floor most of the answering anchors are on.
-                values, counts = np.unique(floors, return_counts=True)
-                by_floor.setdefault(str(values[np.argmax(counts)]), []).append(i)
-        for floor_id, indices in by_floor.items():
+        for floor_id, indices in self._by_floor(model, reports).items():
             floor = model.floors[floor_id]
             batch = [reports[i] for i in indices]
             for i, estimate in zip(indices, self._solve_floor(model, floor, batch)):
                 out[i] = estimate
         return out
+
+    @staticmethod
+    def _by_floor(model: SiteModel, reports: list[UwbReport]) -> dict[str, list[int]]:
+        """Report indices by the floor most of each report's answering anchors are on."""
+        by_floor: dict[str, list[int]] = {}
+        for i, report in enumerate(reports):
+            floors = [model.anchor_floor[r.anchor_id][0] for r in report.ranges if r.anchor_id in model.anchor_floor]
+            if floors:
+                values, counts = np.unique(floors, return_counts=True)
+                by_floor.setdefault(str(values[np.argmax(counts)]), []).append(i)
+        return by_floor
 
     def _window_nlos(self, model: SiteModel, floor: FloorModel, reports: list[UwbReport], ranges_m: np.ndarray):
         """Seed 001's screen where it applies: (n, m) P(NLOS) in {0, 1} from the anchor's SVM
@@ -520,7 +532,8 @@ class MethodEngine:
 
     # The ladder: which estimate stands for each report ---------------------------------
 
-    def _choose(self, reports: Sequence[Report], estimates: list[_Estimate | str | None]) -> list[_Estimate | str]:
+    def _choose(self, reports: Sequence[Report], estimates: list[_Estimate | str | None],
+                taus: dict[str, float]) -> list[_Estimate | str]:
         s = self.settings
         chosen: list[_Estimate | str] = []
         for report, estimate in zip(reports, estimates):
@@ -540,7 +553,7 @@ class MethodEngine:
             paired = state.wifi if report.timestamp_s - state.wifi_s <= s.pair_window_s else None
             if paired is not None and paired.floor == estimate.floor:
                 if s.method == "selection":
-                    estimate = self._select(estimate, paired)
+                    estimate = self._select(estimate, paired, taus[report.site_id])
                 elif s.method in ("auto", "fused") and not estimate.los_only and estimate.P is not None:
                     estimate = self._fuse(estimate, paired)
             chosen.append(estimate)
@@ -553,10 +566,74 @@ class MethodEngine:
         return replace(uwb, xy=fused.position_m[0], P=fused.covariance_m2[0], method="fused",
                        quality={**uwb.quality, "fusion_mahalanobis": float(fused.mahalanobis[0])})
 
-    def _select(self, uwb: _Estimate, wifi: _Estimate) -> _Estimate:
+    def _select(self, uwb: _Estimate, wifi: _Estimate, tau: float) -> _Estimate:
         accuracy = wifi.quality.get("rp_accuracy")
-        use_wifi = uwb.los_count < 3 or (accuracy is not None and accuracy > self.settings.selection_tau)
-        return wifi if use_wifi else uwb
+        use_wifi = uwb.los_count < 3 or (accuracy is not None and accuracy > tau)
+        chosen = wifi if use_wifi else uwb
+        # -inf ("always WiFi") is not JSON: null.
+        return replace(chosen, quality={**chosen.quality, "selection_tau": _finite(tau)})
+
+    def selection_tau(self, model: SiteModel) -> dict:
+        """Seed 001's threshold for ``model``'s site: LOCUS_SELECTION_TAU when set, else the
+        tau :func:`~app.estimation.wifi_models.choose_tau` picks on the survey (once per
+        site model): every WiFi survey scan's out-of-fold DNN fix, paired with the
+        Filtered_LSS fixes of the located UWB survey reports at the same reference point.
+        The UWB side is in-sample for the window SVM (it trained on those windows), which
+        flatters UWB and so errs towards trusting WiFi less. Returns ``{"tau", "source",
+        ...}``."""
+        if self.settings.selection_tau is not None:
+            return {"tau": float(self.settings.selection_tau), "source": "setting"}
+        cached = model.extras.get("selection_tau")
+        if cached is None:
+            cached = model.extras["selection_tau"] = self._survey_tau(model)
+        return cached
+
+    def _survey_tau(self, model: SiteModel) -> dict:
+        default = {"tau": DEFAULT_SELECTION_TAU, "source": "default"}
+        fitted = model.rp_model("dnn")
+        prints, wifi = model.located_uwb_survey, model.wifi_fingerprints
+        if fitted is None or not prints or wifi is None:
+            return default
+        _classifier, accuracy = fitted
+        out_of_fold = model.extras["rp_dnn_out_of_fold"]
+        reports = [UwbReport(model.site_id, "survey", 0.0, tuple(
+            RangeReading(r["anchor_id"], r["distance_m"], r.get("rx_power_dbm"), r.get("fp_power_dbm"),
+                         tuple(r["samples_m"]) if r.get("samples_m") else None) for r in p["ranges"]))
+            for p in prints]
+        truth = np.array([[p["x_m"], p["y_m"]] for p in prints], dtype=float)
+        error_m = np.full(len(reports), np.nan)
+        los_count = np.zeros(len(reports), dtype=int)
+        for floor_id, rows in self._by_floor(model, reports).items():
+            floor = model.floors[floor_id]
+            batch = [reports[i] for i in rows]
+            ranges, rx, fp, heights = self._arrays(model, floor, batch)
+            p_window, window_ranges = self._window_nlos(model, floor, batch, ranges)
+            screened = self._screen(floor, window_ranges, rx, fp, heights, rule_only=True, p_window=p_window)
+            rows = np.asarray(rows)
+            error_m[rows] = np.linalg.norm(screened.solution.position_m[:, :2] - truth[rows], axis=1)
+            los_count[rows] = (screened.used_mask & ~screened.nlos_mask).sum(axis=1)
+        # Per reference point (matched by position to the centimetre): the UWB survey's mean
+        # error and median LOS count.
+        uwb_at: dict[tuple, tuple[float, int]] = {}
+        keys = [(round(x, 2), round(y, 2)) for x, y in truth]
+        for key in dict.fromkeys(keys):
+            at = np.array([k == key for k in keys])
+            uwb_at[key] = (float(np.nanmean(error_m[at])) if np.isfinite(error_m[at]).any() else np.nan,
+                           int(np.median(los_count[at])))
+        acc, los, e_wifi, e_uwb = [], [], [], []
+        for i, (x, y) in enumerate(wifi.positions_m):
+            paired = uwb_at.get((round(float(x), 2), round(float(y), 2)))
+            if paired is None or (paired[1] >= 3 and not np.isfinite(paired[0])):
+                continue
+            acc.append(accuracy.get(out_of_fold["predicted"][i], np.nan))
+            los.append(paired[1])
+            e_wifi.append(float(np.linalg.norm(out_of_fold["position_m"][i] - wifi.positions_m[i])))
+            e_uwb.append(paired[0])
+        if len(acc) < MIN_TAU_PAIRS:
+            return default
+        tau, report = choose_tau(np.array(acc, dtype=float), np.array(los), np.array(e_wifi), np.array(e_uwb))
+        return {"tau": tau, "source": "survey", "pairs": len(acc), "mean_error_m": report["mean_error_m"],
+                "wifi_fraction": report["wifi_fraction"], "curve": report["curve"]}
 
     # Tracking ---------------------------------------------------------------------------
 
@@ -578,7 +655,14 @@ class MethodEngine:
                 if not np.isfinite(update.position_m[k]).all():
                     continue
                 estimate = chosen[i]
-                out[i] = replace(estimate, xy=update.position_m[k], P=update.covariance_m2[k], quality={
+                # The filter treats fix errors as white, but multipath and NLOS biases repeat
+                # while a tag stands still or walks slowly, and averaging does not remove them:
+                # the stated covariance is the filter's or the fix's, whichever is larger (on
+                # the Kolakowski epochs the filter's alone covered 1% of the errors).
+                P = update.covariance_m2[k]
+                if np.trace(estimate.P) > np.trace(P):
+                    P = estimate.P
+                out[i] = replace(estimate, xy=update.position_m[k], P=P, quality={
                     **estimate.quality, "tracked": True, "gated": not bool(update.accepted[k]),
                     "speed_mps": float(np.hypot(*update.velocity_mps[k])),
                 })

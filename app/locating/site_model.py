@@ -15,6 +15,7 @@ from app.estimation.wifi_models import (
     GaussianRpClassifier,
     KnnRpClassifier,
     MlpRpClassifier,
+    cross_val_predict_rp,
     rp_accuracy_by_cv,
 )
 
@@ -86,6 +87,9 @@ class SiteModel:
     # Seed 001's per-anchor LOS/NLOS SVMs over windows of ranges, from a survey whose
     # reports carry ``samples_m`` at known positions (None: no such survey).
     window_svm: WindowStatisticsSvm | None = None
+    # Survey reports in the ranges form at known positions (seed 001's UWB offline phase):
+    # the SVMs' windows, and the UWB side of the per-site choice of tau.
+    located_uwb_survey: list[dict] = field(default_factory=list)
     extras: dict = field(default_factory=dict)
 
     @classmethod
@@ -148,6 +152,8 @@ class SiteModel:
         if uwb_fingerprints:
             self.fit_uwb(uwb_fingerprints, tag_height_m=tag_height_m)
             self.fit_window_svm(uwb_fingerprints, tag_height_m=tag_height_m)
+            self.located_uwb_survey = [f for f in uwb_fingerprints
+                                       if f.get("ranges") and f.get("x_m") is not None and f.get("y_m") is not None]
         self._pending = None
 
     def survey_windows(self, fingerprints: list[dict], *, tag_height_m: float = 1.0):
@@ -276,6 +282,10 @@ class SiteModel:
                 return None
             factory = RP_CLASSIFIERS[kind]
             classifier = factory().fit(prints.rss_dbm, labels, prints.positions_m, prints.floors)
-            accuracy = rp_accuracy_by_cv(factory, prints.rss_dbm, labels, folds=3, rng=0, by="predicted")
+            predictions = cross_val_predict_rp(factory, prints.rss_dbm, labels, folds=3, rng=0,
+                                               positions_m=prints.positions_m, floors=prints.floors)
+            accuracy = rp_accuracy_by_cv(factory, prints.rss_dbm, labels, by="predicted", predictions=predictions)
             self.extras[key] = (classifier, accuracy)
+            # Every survey scan's out-of-fold prediction: the WiFi side of the choice of tau.
+            self.extras[f"{key}_out_of_fold"] = predictions
         return self.extras[key]

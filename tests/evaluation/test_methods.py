@@ -110,3 +110,20 @@ def test_survey_windows_are_labelled_by_their_excess_over_the_true_distance(lobb
     assert labels[0] == (np.mean(reading["samples_m"][:SVM_WINDOW]) - true_m > NLOS_LABEL_EXCESS_M)
     model.fit_surveys()
     assert model.window_svm is not None and model.extras["window_svm"]["windows"] == len(windows)
+
+
+def test_selection_tau_is_chosen_on_the_survey_unless_set(lobby):
+    from app.locating.engine import Engine, EngineSettings
+
+    doc, train, _ = lobby
+    _doc, model = build_site(doc, train, settings=_with("window_svm"))
+    model.fit_surveys()
+    chosen = Engine(lambda _: model, EngineSettings(method="selection", nlos_classifier="window_svm"))
+    tau = chosen._engine("selection").selection_tau(model)
+    assert tau["source"] == "survey" and tau["pairs"] >= 100
+    errors = [e for _, e in tau["curve"]]
+    # The chosen tau is the curve's minimum: no worse than always-WiFi (tau = -inf, the
+    # first point) or trusting WiFi least (the largest tau).
+    assert tau["mean_error_m"] == min(errors) <= min(errors[0], errors[-1])
+    fixed = Engine(lambda _: model, EngineSettings(method="selection", selection_tau=0.8))
+    assert fixed._engine("selection").selection_tau(model) == {"tau": 0.8, "source": "setting"}

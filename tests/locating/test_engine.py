@@ -118,3 +118,14 @@ def test_a_retrained_nlos_model_is_loaded_from_its_file(tmp_path, doc):
     (tmp_path / "bad.json").write_text("{}")
     with pytest.raises(ValueError, match="lacks"):
         EngineSettings.from_settings(Settings(database_url="sqlite://", nlos_model_path=str(tmp_path / "bad.json")))
+
+
+def test_a_tracked_fix_never_claims_more_than_the_fix_it_was_given(doc):
+    """A static tag with a repeating range bias: the filter averages the fixes, but the bias
+    does not average out, so ``accuracy_m`` must not shrink below a single fix's."""
+    reports = [uwb(doc, "t", 4.0, 6.0, 10.0 + 0.1 * i, bias_m={"A3": 0.3}) for i in range(40)]
+    tracked = engine_for(doc, method="auto", fingerprints=False).locate(reports).fixes
+    single = engine_for(doc, method="fused", fingerprints=False).locate(reports).fixes
+    assert len(tracked) == len(single) == 40
+    assert all(t.quality.get("tracked") for t in tracked[5:])
+    assert tracked[-1].accuracy_m >= single[-1].accuracy_m > 0

@@ -17,7 +17,8 @@ Online (§3.5), per report:
 2. virtual distance measurement (VDM): for each LOS-set member the report does not
    measure, weighted kNN regression over that zone's distance-DB fingerprints with
    ``delta(d_t, d_f) = sqrt(sum_{i: d_t(i) d_f(i) != 0} (d_t(i) - d_f(i))^2)`` (eq. 4) and
-   weights ``1 / delta``;
+   weights ``1 / delta``; the paper does not state k, so by default it is chosen on the
+   survey itself (leave-one-out, the auxiliary anchors' measured distances as targets);
 3. weighted least squares on the three LOS-set distances, ``w_p`` for measured and ``w_s``
    for virtual ones (eq. 2'), 2D with the tag height known.
 
@@ -36,6 +37,7 @@ of seed 000 Table 4 (C-kNN, fingerprints labelled with positions), which with
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,8 +57,21 @@ __all__ = ["FaulEstimate", "Faul", "DistanceFingerprintKnn"]
 _CHUNK_ELEMENTS = 2**22
 # Iteration cap of the final solve. Three distances, one or two of them virtual, are often
 # mutually inconsistent by centimetres; Gauss-Newton then converges only linearly and
-# solve_ranges' default of 25 iterations leaves ~0.2 % of fixes NOT_CONVERGED.
-_MAX_ITERATIONS = 100
+# solve_ranges' default of 25 iterations leaves ~0.2 % of fixes NOT_CONVERGED. Worst are
+# tags almost under an anchor, with a distance shorter than the height difference: 100
+# iterations still left 1 in 500 test reports a few um short of the optimum (seed 000
+# bench, 25 f/m2, 2-PLOS). Only the stragglers keep iterating, so a high cap costs little.
+_MAX_ITERATIONS = 1000
+# VDM k when it cannot be chosen on the survey (an empty database); seed 000 uses k = 3 for
+# its other two kNN steps (zone vote, C-kNN).
+_DEFAULT_VDM_NEIGHBORS = 3
+# Candidates of the leave-one-out choice of the VDM k: 1..this.
+_AUTO_VDM_MAX_NEIGHBORS = 32
+# Held-out fingerprints per zone in that choice (evenly spaced through the zone's rows):
+# bounds the cost of a refit at high densities; the neighbours come from the whole zone.
+_AUTO_VDM_MAX_QUERIES = 200
+# Online updates (add_fingerprints) choose k again once the database is this much larger.
+_AUTO_VDM_REGROWTH = 1.25
 
 
 # --------------------------------------------------------------------------- validation
@@ -160,6 +175,57 @@ class _FingerprintBlock:
             yield slice(start, min(start + step, n_reports))
 
 
+def _vdm_loo_abs_errors(block: _FingerprintBlock, members: np.ndarray, is_primary: np.ndarray,
+                       *, k_max: int, eps: float, max_queries: int) -> tuple[np.ndarray, int]:
+    """Leave-one-out VDM errors of one zone's distance DB for k = 1..k_max (eq. 4, 1/delta).
+
+    Each held-out fingerprint becomes an online report: its secondary placeholders emptied
+    (online only permanent anchors range, seed 000 §3.5) and, in turn, none and every
+    non-empty subset of the LOS-set's primaries failed as well (§4.3 fault tolerance; the
+    paper's own p-PLOS test cases annul them too). The targets are the LOS-set members the
+    report then lacks, measured by the fingerprint itself (auxiliary anchors in LOS, so no
+    ground truth is needed), estimated from the zone's other fingerprints.
+
+    Returns the (k_max,) sums of |estimate - measured| over all held-out targets and their
+    number; k larger than the candidates means all of them, as in ``predict``.
+    """
+    n = block.size
+    totals = np.zeros(k_max)
+    count = 0
+    if n < 2:
+        return totals, count
+    held = np.unique(np.linspace(0, n - 1, min(n, max_queries)).round().astype(np.int64))
+    base = np.where(is_primary[None, :] & block.measured[held], block.D[held], np.nan)
+    los_primaries = [int(j) for j in members if is_primary[j]]
+    drops = [()] + [c for r in range(1, len(los_primaries) + 1)
+                    for c in itertools.combinations(los_primaries, r)]
+    for drop in drops:
+        query = base.copy()
+        query[:, list(drop)] = np.nan
+        measured = np.isfinite(query)
+        Dq, Mq = np.where(measured, query, 0.0), measured.astype(float)
+        for sl in block.chunks(held.size):
+            delta2, _ = _common_distance_sq(Dq[sl], Mq[sl], block.D, block.M, block.D_sq)
+            delta2[np.arange(delta2.shape[0]), held[sl]] = np.inf  # leave the report out
+            for j in members.tolist():
+                target = np.where(block.measured[held[sl], j] & ~measured[sl, j],
+                                  block.D[held[sl], j], np.nan)
+                cand = np.flatnonzero(block.measured[:, j])
+                if cand.size == 0 or not np.isfinite(target).any():
+                    continue
+                nn, d2 = _k_nearest(delta2[:, cand], k_max)
+                delta = np.sqrt(d2)
+                w = np.where(np.isfinite(delta), 1.0 / (delta + eps), 0.0)
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    est = np.cumsum(w * block.D[cand[nn], j], axis=1) / np.cumsum(w, axis=1)
+                if est.shape[1] < k_max:  # fewer candidates than k: all of them
+                    est = np.pad(est, ((0, 0), (0, k_max - est.shape[1])), mode="edge")
+                ok = np.isfinite(target) & np.isfinite(d2[:, 0])
+                totals += np.abs(est[ok] - target[ok, None]).sum(axis=0)
+                count += int(ok.sum())
+    return totals, count
+
+
 # --------------------------------------------------------------------------- FAUL
 
 
@@ -206,8 +272,15 @@ class Faul:
     ----------
     zone_neighbors : int >= 1
         k of the zone-identification vote (eq. 3; the paper uses 3).
-    vdm_neighbors : int >= 1
-        k of the VDM regression (eq. 4; 3 here, the paper does not state it).
+    vdm_neighbors : int >= 1 or "auto"
+        k of the VDM regression (eq. 4). The paper does not state it; "auto" (default)
+        chooses it on the survey at fit, and again after online updates have grown the
+        database by a quarter (or filled an empty one): the k in 1..32 with the
+        smallest leave-one-out VDM error (mean absolute, pooled over zones) when each
+        fingerprint, stripped to what an online report holds (primaries only, and with
+        each subset of its LOS-set primaries failed), is estimated from the rest of its
+        zone against the auxiliary anchors' measured distances. 3 when the database is
+        empty.
     w_primary, w_secondary : float > 0
         Weights of measured and virtual distances in the final solve (eq. 2'; 3 and 1).
         The paper weights by placeholder role; measured vs. virtual is the same thing
@@ -224,14 +297,16 @@ class Faul:
     anchor_positions_m_ : (m, 3); is_primary_ : (m,) bool; los_sets_ : (z, 3) int;
     n_zones_ : int; plos_ : (z,) int, the p of each zone's p-PLOS coverage;
     distance_db_m_ : (f, m) float, NaN where not measured; distance_db_zones_ : (f,) int;
-    zone_db_positions_m_ : (g, 2) coarse positions; zone_db_zones_ : (g,) int.
+    zone_db_positions_m_ : (g, 2) coarse positions; zone_db_zones_ : (g,) int;
+    vdm_neighbors_ : int, the k the VDM uses; vdm_cv_mde_m_ : (32,) float, the
+    leave-one-out VDM error by k = 1..32 behind the "auto" choice (NaN when not computed).
     """
 
     def __init__(
         self,
         *,
         zone_neighbors: int = 3,
-        vdm_neighbors: int = 3,
+        vdm_neighbors: int | str = "auto",
         w_primary: float = 3.0,
         w_secondary: float = 1.0,
         eps_m: float = 1e-6,
@@ -246,7 +321,11 @@ class Faul:
 
     def _check_settings(self) -> None:
         _check_int(self.zone_neighbors, "zone_neighbors", 1)
-        _check_int(self.vdm_neighbors, "vdm_neighbors", 1)
+        if not (isinstance(self.vdm_neighbors, str) and self.vdm_neighbors == "auto"):
+            if isinstance(self.vdm_neighbors, str):
+                raise ValueError(f"Expected vdm_neighbors 'auto' or an integer >= 1, got "
+                                 f"{self.vdm_neighbors!r}")
+            _check_int(self.vdm_neighbors, "vdm_neighbors", 1)
         _check_positive(self.w_primary, "w_primary")
         _check_positive(self.w_secondary, "w_secondary")
         _check_positive(self.eps_m, "eps_m")
@@ -327,6 +406,7 @@ class Faul:
         self.distance_db_zones_ = np.zeros(0, dtype=np.int64)
         self.zone_db_positions_m_ = np.zeros((0, 2))
         self.zone_db_zones_ = np.zeros(0, dtype=np.int64)
+        self.vdm_cv_mde_m_ = np.full(_AUTO_VDM_MAX_NEIGHBORS, np.nan)  # no choice made yet
         self._append(fp, zones)
         return self
 
@@ -345,6 +425,31 @@ class Faul:
             z: _FingerprintBlock(self.distance_db_m_[self.distance_db_zones_ == z])
             for z in np.unique(self.distance_db_zones_).tolist()
         }
+        # The choice costs ~0.2 s at 100 f/m2 over 80 m2 (one core): online updates redo it only
+        # once the database has grown by a quarter (or when it had nothing to learn from).
+        size = self.distance_db_m_.shape[0]
+        if not np.isfinite(self.vdm_cv_mde_m_).any() or size >= _AUTO_VDM_REGROWTH * self._vdm_chosen_at:
+            self._choose_vdm_neighbors()
+
+    def _choose_vdm_neighbors(self) -> None:
+        """Set ``vdm_neighbors_`` (and ``vdm_cv_mde_m_``): the setting, or the k with the
+        smallest leave-one-out VDM error on the current database (see the class doc)."""
+        k_max = _AUTO_VDM_MAX_NEIGHBORS
+        self.vdm_cv_mde_m_ = np.full(k_max, np.nan)
+        self._vdm_chosen_at = self.distance_db_m_.shape[0]
+        if self.vdm_neighbors != "auto":
+            self.vdm_neighbors_ = int(self.vdm_neighbors)
+            return
+        totals, count = np.zeros(k_max), 0
+        for z, block in self._blocks.items():
+            t, c = _vdm_loo_abs_errors(block, self.los_sets_[z], self.is_primary_, k_max=k_max,
+                                       eps=float(self.eps_m), max_queries=_AUTO_VDM_MAX_QUERIES)
+            totals, count = totals + t, count + c
+        if count == 0:
+            self.vdm_neighbors_ = _DEFAULT_VDM_NEIGHBORS
+            return
+        self.vdm_cv_mde_m_ = totals / count
+        self.vdm_neighbors_ = int(np.argmin(self.vdm_cv_mde_m_)) + 1  # ties: the smaller k
 
     def _coarse(self, distances: np.ndarray, tag_height_m) -> np.ndarray:
         """(n, 2) least-squares positions (eq. 2) on the given distances; NaN if none."""
@@ -425,7 +530,7 @@ class Faul:
         """VDM estimates to every LOS-set member of each report's zone (seed 000 §3.5.2).
 
         For report t in zone z and member j of LOS-set(z): among z's distance-DB
-        fingerprints that hold j, the ``vdm_neighbors`` nearest by eq. 4 (Euclidean over
+        fingerprints that hold j, the ``vdm_neighbors_`` nearest by eq. 4 (Euclidean over
         the elements measured in both vectors; fingerprints sharing none are skipped), and
         ``sum_f w_f d_f(j) / sum_f w_f`` with ``w_f = 1 / (delta_f + eps_m)``.
 
@@ -449,7 +554,7 @@ class Faul:
         """VDM where ``wanted`` (n, m) and the column is in the zone's LOS-set."""
         n, m = d.shape
         out = np.full((n, m), np.nan)
-        k = int(self.vdm_neighbors)
+        k = int(self.vdm_neighbors_)
         eps = float(self.eps_m)
         measured = np.isfinite(d)
         Dt_all = np.where(measured, d, 0.0)

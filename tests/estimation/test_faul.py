@@ -8,6 +8,8 @@ reports are ``test_lines`` with ``plos=p`` (seed 000 §4.2's p-PLOS cases).
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -282,6 +284,95 @@ def test_a_dead_primary_anchor_is_replaced_by_its_virtual_distance(site, fitted,
     assert np.nanmean(_errors_m(est, truth[rows])[right]) < 0.25
 
 
+@pytest.mark.parametrize("density", [25.0, 12.5, 6.25])
+@pytest.mark.parametrize("plos", [1, 0])
+def test_faul_beats_conventional_knn_with_exact_labels_in_1plos_and_0plos(site, reports, density, plos):
+    # Seed 000 Table 4 at 25 f/m2: FAUL 9.04 vs C-kNN-E 12.73 cm (1-PLOS), 12.3 vs 15.33 cm
+    # (0-PLOS). At 0-PLOS all three LOS-set distances are virtual and FAUL is itself a kNN
+    # in distance space; it keeps its edge through the VDM k chosen on the survey (with
+    # k = 3 it lost to C-kNN at 25 f/m2 on the bench: 16.6 vs 16.0 cm).
+    fp, zones, xy = labelled_survey(site, density, SEED + 1)
+    faul = Faul().fit(site.anchor_positions_m, site.is_primary, site.los_sets, fp, zones,
+                      tag_height_m=site.tag_height_m)
+    knn = DistanceFingerprintKnn(n_neighbors=3).fit(fp, xy)
+    d, truth, _ = reports(plos)
+    faul_mde = _mde_m(faul.predict(d, tag_height_m=site.tag_height_m), truth)
+    knn_xy, _ = knn.predict(d)
+    knn_mde = float(np.mean(np.linalg.norm(knn_xy - truth, axis=1)))
+    assert faul_mde < knn_mde
+
+
+def _loo_vdm_curve(site, fp, zones, k_max, eps):
+    """Reference for the "auto" VDM k, one held-out fingerprint at a time: stripped to its
+    primaries (and each subset of its LOS-set primaries failed), its LOS-set members it
+    then lacks estimated from the rest of its zone by eq. 4 with weights 1 / delta."""
+    total, count = np.zeros(k_max), 0
+    for z in np.unique(zones):
+        rows = fp[zones == z]
+        los = site.los_sets[z]
+        los_primaries = [j for j in los if site.is_primary[j]]
+        subsets = [()] + [tuple(c) for r in range(1, len(los_primaries) + 1)
+                          for c in itertools.combinations(los_primaries, r)]
+        for i, held in enumerate(rows):
+            for failed in subsets:
+                q = np.where(site.is_primary, held, np.nan)
+                q[list(failed)] = np.nan
+                for j in los:
+                    if np.isfinite(q[j]) or not np.isfinite(held[j]):
+                        continue
+                    deltas, values = [], []
+                    for c, other in enumerate(rows):
+                        common = np.isfinite(q) & np.isfinite(other)
+                        if c == i or not np.isfinite(other[j]) or not common.any():
+                            continue
+                        deltas.append(np.sqrt(np.sum((q[common] - other[common]) ** 2)))
+                        values.append(other[j])
+                    if not deltas:
+                        continue
+                    order = np.argsort(deltas, kind="stable")
+                    delta, value = np.asarray(deltas)[order], np.asarray(values)[order]
+                    for k in range(1, k_max + 1):
+                        w = 1.0 / (delta[:k] + eps)
+                        total[k - 1] += abs(np.sum(w * value[:k]) / np.sum(w) - held[j])
+                    count += 1
+    return total / count
+
+
+def test_auto_vdm_k_is_the_leave_one_out_minimum_on_the_survey(site):
+    # Z3 (LOS-set {P2, P3, S9}: four primary-failure subsets) and Z5 (all secondary).
+    fp, zones = simulated_survey(site, 6.25, SEED)
+    keep = np.isin(zones, [site.zone_ids.index("Z3"), site.zone_ids.index("Z5")])
+    fp, zones = np.where(fp[keep] > 0, fp[keep], np.nan), zones[keep]
+    faul = Faul().fit(site.anchor_positions_m, site.is_primary, site.los_sets, fp, zones)
+    k_max = faul.vdm_cv_mde_m_.size
+    ref = _loo_vdm_curve(site, fp, zones, k_max, faul.eps_m)
+    np.testing.assert_allclose(faul.vdm_cv_mde_m_, ref, rtol=1e-9)
+    assert faul.vdm_neighbors_ == int(np.argmin(ref)) + 1
+    assert 1 < faul.vdm_neighbors_ < k_max  # an interior minimum: the choice is not a clamp
+
+
+def test_auto_vdm_k_grows_with_the_survey_density(fitted):
+    # Denser surveys hold more fingerprints within the noise of eq. 4: averaging more of
+    # them pays; sparse ones must stay local.
+    k = {density: fitted(density).vdm_neighbors_ for density in (50.0, 25.0, 6.25)}
+    assert k[50.0] >= k[25.0] > k[6.25] >= 2
+
+
+def test_a_fixed_vdm_k_is_used_as_given_and_an_empty_database_chooses_later(site):
+    fp, zones = simulated_survey(site, 12.5, SEED)
+    fixed = Faul(vdm_neighbors=3).fit(site.anchor_positions_m, site.is_primary, site.los_sets, fp, zones)
+    assert fixed.vdm_neighbors_ == 3 and np.isnan(fixed.vdm_cv_mde_m_).all()
+
+    empty = Faul().fit(site.anchor_positions_m, site.is_primary, site.los_sets,
+                       np.zeros((0, site.anchor_positions_m.shape[0])), np.zeros(0, int))
+    assert empty.vdm_neighbors_ == 3 and np.isnan(empty.vdm_cv_mde_m_).all()
+    empty.add_fingerprints(fp, zones)  # the vectors that hold their whole LOS-set
+    chosen = Faul().fit(site.anchor_positions_m, site.is_primary, site.los_sets,
+                        empty.distance_db_m_, empty.distance_db_zones_)
+    assert np.isfinite(empty.vdm_cv_mde_m_).all()
+    assert empty.vdm_neighbors_ == chosen.vdm_neighbors_
+
+
 # --------------------------------------------------------------------------- DB update
 
 
@@ -417,6 +508,8 @@ def test_bad_inputs_raise(site):
         Faul().fit(a, np.zeros(m, bool), los, fp, z)
     with pytest.raises(ValueError, match="vdm_neighbors"):
         Faul(vdm_neighbors=0).fit(a, prim, los, fp, z)
+    with pytest.raises(ValueError, match="vdm_neighbors 'auto' or an integer"):
+        Faul(vdm_neighbors="five").fit(a, prim, los, fp, z)
     with pytest.raises(ValueError, match="w_secondary"):
         Faul(w_secondary=-1.0).fit(a, prim, los, fp, z)
     with pytest.raises(ValueError, match="fitted"):

@@ -89,11 +89,15 @@ def seed000(quick: bool) -> dict:
     doc = scenarios.five_room_flat()
     densities = [25.0, 6.25] if quick else [100.0, 50.0, 25.0, 12.5, 6.25]
     n_points = 150 if quick else 500
-    tests = {p: scenarios.test_lines(doc, rng=np.random.default_rng(100 + p), plos=p, n_points=n_points, wifi=False)
+    # Seed 000 §4.2: fingerprints and test vectors are each the mean of five ranging rounds.
+    rounds = scenarios.SEED000_ROUNDS
+    tests = {p: scenarios.test_lines(doc, rng=np.random.default_rng(100 + p), plos=p, n_points=n_points, wifi=False,
+                                     samples_per_range=rounds)
              for p in (3, 2, 1, 0)}
     rows = []
     for density in densities:
-        train = scenarios.survey_lines(doc, density_per_m2=density, rng=np.random.default_rng(7))
+        train = scenarios.survey_lines(doc, density_per_m2=density, rng=np.random.default_rng(7),
+                                       rounds_per_point=rounds)
         for p, test in tests.items():
             row = {"case": f"{p}-PLOS", "density_f_m2": density,
                    "paper_faul_mde_cm": PAPER_FAUL[p][density][0] if density in PAPER_FAUL[p] else None,
@@ -104,7 +108,8 @@ def seed000(quick: bool) -> dict:
                 row[f"{method}_mde_cm"], row[f"{method}_rmse_cm"] = cm(s["mde_m"]), cm(s["rmse_m"])
                 row[f"{method}_zone_hit"] = s["zone_hit_rate"]
             rows.append(row)
-    return {"rows": rows, "setup": f"simulated 80 m2 flat, {n_points} test points per case, tests fixed across densities"}
+    return {"rows": rows, "setup": f"simulated 80 m2 flat, {n_points} test points per case, tests fixed across "
+                                   f"densities, fingerprints and test vectors means of {rounds} rounds (seed 000 §4.2)"}
 
 
 # Seed 001's rows as the paper ran them (its SVMs on windows of 10 ranges decide LOS, its

@@ -594,7 +594,7 @@ class MethodEngine:
         prints, wifi = model.located_uwb_survey, model.wifi_fingerprints
         if fitted is None or not prints or wifi is None:
             return default
-        _classifier, accuracy = fitted
+        # (fitted also holds the accuracy map the online rule uses; tau is chosen without it)
         out_of_fold = model.extras["rp_dnn_out_of_fold"]
         reports = [UwbReport(model.site_id, "survey", 0.0, tuple(
             RangeReading(r["anchor_id"], r["distance_m"], r.get("rx_power_dbm"), r.get("fp_power_dbm"),
@@ -620,12 +620,22 @@ class MethodEngine:
             at = np.array([k == key for k in keys])
             uwb_at[key] = (float(np.nanmean(error_m[at])) if np.isfinite(error_m[at]).any() else np.nan,
                            int(np.median(los_count[at])))
+        # Each scan's predicted-RP accuracy without the scan itself (seed 001 eq. 1 "by
+        # predicted", leave-one-out): with a few scans per RP, the accuracy counted with the
+        # scan would reward exactly the scans it was right on, and tau would trust WiFi too much.
+        predicted = np.asarray(out_of_fold["predicted"], dtype=object)
+        correct = predicted == model._rp_labels(wifi)
+        per_rp: dict = {}
+        for rp, ok in zip(predicted.tolist(), correct.tolist()):
+            n_rp, right = per_rp.get(rp, (0, 0))
+            per_rp[rp] = (n_rp + 1, right + int(ok))
         acc, los, e_wifi, e_uwb = [], [], [], []
         for i, (x, y) in enumerate(wifi.positions_m):
             paired = uwb_at.get((round(float(x), 2), round(float(y), 2)))
             if paired is None or (paired[1] >= 3 and not np.isfinite(paired[0])):
                 continue
-            acc.append(accuracy.get(out_of_fold["predicted"][i], np.nan))
+            n_rp, right = per_rp[predicted[i]]
+            acc.append((right - int(correct[i])) / (n_rp - 1) if n_rp > 1 else np.nan)
             los.append(paired[1])
             e_wifi.append(float(np.linalg.norm(out_of_fold["position_m"][i] - wifi.positions_m[i])))
             e_uwb.append(paired[0])

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -49,6 +50,8 @@ __all__ = [
     "SCENARIOS",
     "CHANNELS",
     "DEFAULT_T0_S",
+    "SEED000_ROUNDS",
+    "SEED000_SITES",
     "SEED001_SAMPLES_PER_RANGE",
     "SEED001_SITES",
     "SEED001_WINDOWS_PER_RP",
@@ -329,6 +332,10 @@ CHANNELS: dict[str, UwbChannel] = {
 #: Seed 001's protocol: a window of this many ranges per anchor per fix (the SVM's input),
 #: and this many surveyed windows per reference point to train on.
 SEED001_SITES = ("los_hall", "nlos_lobby")
+#: Seed 000's protocol (§4.2): every fingerprint and every test vector is the mean of five
+#: ranging rounds at its point.
+SEED000_SITES = ("five_room_flat",)
+SEED000_ROUNDS = 5
 SEED001_SAMPLES_PER_RANGE = 10
 SEED001_WINDOWS_PER_RP = 5
 
@@ -481,6 +488,7 @@ def survey_lines(
     channel: UwbChannel | None = None,
     wifi_channel: WifiChannel | None = None,
     scans_per_rp: int = 5,
+    rounds_per_point: int = 1,
     windows_per_rp: int = 0,
     samples_per_range: int = 10,
     tag_id: str = "surveyor",
@@ -494,7 +502,9 @@ def survey_lines(
     area)`` uniform random points in the zone, one ``uwb_fingerprint`` line per point
     holding the full distance vector ``distances_m`` (element i = anchor with index i;
     0 = not measured: out of range, dropped, or an empty placeholder) and the zone label,
-    no coordinates. Vectors with fewer than 3 distances are not written.
+    no coordinates. Vectors with fewer than 3 distances are not written. With
+    ``rounds_per_point`` > 1 each vector is the mean of that many ranging rounds at its
+    point (seed 000 §4.2 averages five), an anchor counted where any round measured it.
 
     WiFi: ``scans_per_rp`` ``wifi_fingerprint`` scans at each reference point when the
     floor has APs with positions (survey device: no device offset).
@@ -524,13 +534,18 @@ def survey_lines(
             if not present:
                 continue
             xy = sample_in_polygon(poly, n, rng)
-            tags = np.column_stack([xy, np.full(n, site.tag_z_m)])
+            rounds = max(int(rounds_per_point), 1)
+            tags = np.repeat(np.column_stack([xy, np.full(n, site.tag_z_m)]), rounds, axis=0)
             segs, _ = site.walls[floor]
             obs = channel.simulate(tags, _anchor_xyz(present), segs, rng=rng)
+            ranges = obs.ranges_m.reshape(n, rounds, -1)
+            with np.errstate(invalid="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # all rounds lost: NaN
+                mean_ranges = np.nanmean(ranges, axis=1)
             idx = np.array([a["index"] for a in present])
             for i in range(n):
                 vec = np.zeros(site.n_index)
-                r = obs.ranges_m[i]
+                r = mean_ranges[i]
                 ok = np.isfinite(r)
                 if ok.sum() < 3:
                     continue
@@ -818,8 +833,9 @@ def write_scenario(
     p.write_text(json.dumps(d, indent=2) + "\n", encoding="utf-8")
     paths["deployment"] = p
     seed001 = name in SEED001_SITES
+    rounds = SEED000_ROUNDS if name in SEED000_SITES else 1
     paths["train"] = write_jsonl(out / "train.jsonl", survey_lines(
-        d, density_per_m2=density_per_m2, rng=rng, channel=channel,
+        d, density_per_m2=density_per_m2, rng=rng, channel=channel, rounds_per_point=rounds,
         windows_per_rp=SEED001_WINDOWS_PER_RP if seed001 else 0, samples_per_range=SEED001_SAMPLES_PER_RANGE))
     if n_per_rp is None and seed001:
         n_per_rp = 30
@@ -833,6 +849,7 @@ def write_scenario(
         for plos in (3, 2, 1, 0):
             paths[f"test_{plos}plos"] = write_jsonl(
                 out / f"test_{plos}plos.jsonl",
-                test_lines(d, rng=rng, n_points=n_points, plos=plos, wifi=False, channel=channel, t0_s=t0))
+                test_lines(d, rng=rng, n_points=n_points, plos=plos, wifi=False, channel=channel, t0_s=t0,
+                           samples_per_range=rounds if rounds > 1 else 0))
     return paths
 

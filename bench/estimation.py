@@ -10,7 +10,12 @@ solver:   10,000 simulated 8-anchor LOS reports (sigma 3.5 cm): the batched
 wifi_knn: ``WifiKnn`` against scikit-learn ``KNeighborsRegressor(weights="distance")`` on
           UJIIndoorLoc (19,937 training, 1,111 validation scans), batched and one query at
           a time, and whether the predictions agree ("identical": equal to rounding on the
-          queries whose k neighbours share one floor). "uji_selected": the settings
+          queries whose k neighbours share one floor). Like for like: k = 3, Euclidean,
+          1/d weights, scikit-learn given ``WifiKnn.transform``'s "powed" features (brute
+          force, float64), and its batched time excludes that transform. No thread limits
+          are set: both run on their default pools ("threads": OpenBLAS for numpy's
+          products, OpenMP for scikit-learn's search), and the two are timed alternately
+          (median of 7) so load on a shared machine falls on both. "uji_selected": the settings
           ``select_wifi_knn`` picks by grouped CV on the training scans (groups = RP ids,
           scans that heard nothing dropped as the adapter does), scored on validation.
 
@@ -37,6 +42,7 @@ from app.estimation import llse, solve_ranges  # noqa: E402
 UJI_ZIP = Path("/work/shared/datasets/ujiindoorloc/UJIIndoorLoc.zip")
 REPEATS = 3
 SOLVER_LOCUS_REPEATS = 11
+WIFI_BATCHED_REPEATS = 7
 
 
 def _median_time(fn, repeats: int = REPEATS) -> tuple[float, object]:
@@ -170,6 +176,25 @@ def bench_uji_selected(*, rng: int = 0) -> dict:
     }
 
 
+def _median_times_alternating(fns, repeats: int) -> list[tuple[float, object]]:
+    """(median time, last result) of each function, called in turn ``repeats`` times."""
+    times = [[] for _ in fns]
+    outs = [None] * len(fns)
+    for _ in range(repeats):
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            outs[i] = fn()
+            times[i].append(time.perf_counter() - t0)
+    return [(float(np.median(t)), out) for t, out in zip(times, outs)]
+
+
+def _thread_pools() -> dict:
+    """Threads of the native pools loaded (numpy's BLAS, scikit-learn's OpenMP)."""
+    from threadpoolctl import threadpool_info
+
+    return {f"{p['internal_api']}:{p['prefix']}": p["num_threads"] for p in threadpool_info()}
+
+
 def bench_wifi_knn(*, n_single: int = 100, n_neighbors: int = 3) -> dict:
     if not UJI_ZIP.exists():
         return {"skipped": f"{UJI_ZIP} not found"}
@@ -189,8 +214,9 @@ def bench_wifi_knn(*, n_single: int = 100, n_neighbors: int = 3) -> dict:
     # on the queries whose k neighbours share one floor (where WifiKnn's answer is the same).
     sk.fit(X_train, train["positions_m"])
 
-    t_locus, est = _median_time(lambda: knn.predict(test["rss_dbm"]))
-    t_sk, pred_sk = _median_time(lambda: sk.predict(X_test))
+    (t_locus, est), (t_sk, pred_sk) = _median_times_alternating(
+        [lambda: knn.predict(test["rss_dbm"]), lambda: sk.predict(X_test)], WIFI_BATCHED_REPEATS
+    )
     one_floor = np.array(
         [len(set(train["floors"][row])) == 1 for row in est.neighbor_indices]
     ) & (est.status == 0)
@@ -207,6 +233,7 @@ def bench_wifi_knn(*, n_single: int = 100, n_neighbors: int = 3) -> dict:
         "n_queries": int(X_test.shape[0]),
         "settings": {"n_neighbors": n_neighbors, "metric": knn.metric,
                      "representation": knn.representation},
+        "threads": _thread_pools(),
         "locus_batched_s": t_locus,
         "sklearn_batched_s": t_sk,
         "batched_speedup": t_sk / t_locus,

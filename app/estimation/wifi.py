@@ -19,7 +19,13 @@ stored shifted so "not heard" is 0 (Euclidean and Manhattan distances do not cha
 a common shift; Bray-Curtis is corrected for it), so distances only touch the APs a query
 hears: Euclidean by a matrix product over those columns, Manhattan and Bray-Curtis through
 ``|u - v| = u + v - 2 min(u, v)`` over the APs both hear. Queries are processed in chunks so
-a (1111 x 19937 x 520) problem stays within a few hundred MB.
+a (1111 x 19937 x 520) problem stays within a few hundred MB; Euclidean chunks gather
+queries heard in the same part of the site, so they hear few APs between them.
+
+Euclidean neighbours are exact although ranked in float32: every fingerprint whose ranking
+lies within twice a bound of its rounding error of the k-th smallest is a candidate
+(found from block minima, without partitioning whole rows), ranked again in float64, and
+the k nearest by the exact distance are kept, ties to the lower training row.
 
 Hierarchy (optional): ``floor_neighbors`` neighbours vote the floor (and, with
 ``groups_of_floor``, first the building, then the floor inside it); the position is the
@@ -52,7 +58,9 @@ _REPRESENTATIONS = ("raw", "positive", "exponential", "powed")
 _ALPHA = 24.0  # exponential representation (Torres-Sospedra et al. 2015)
 _BETA = np.e  # powed representation
 _CHUNK_ELEMENTS = 2**23  # query chunk x fingerprints held at once (64 MB of float64)
-_DENSE_RANKING_MIN_QUERIES = 32  # below this, Euclidean ranking uses the sparse product
+_CHUNK_QUERIES = 128  # at most: a chunk's queries hear fewer APs, its ranking stays in cache
+_RANK_BLOCKS = 64  # Euclidean candidates: a row's ranking is cut in this many blocks
+_PAIR_CHUNK = 4096  # (query, candidate) pairs whose exact distances are computed at once
 
 
 def represent_rss(
@@ -273,11 +281,19 @@ class WifiKnn:
         self.sum_ = features.sum(axis=1)
         # Column-compressed: per AP, which fingerprints hear it; its transpose is CSR.
         self.by_ap_ = sparse.csc_matrix(features)
-        # Euclidean candidates are ranked in float32 (half the memory traffic); the chosen
-        # ones are then measured exactly in float64, and the candidate window (k + 32) is far
-        # wider than float32's rounding can reorder, so the neighbours are the same.
-        self.features32_ = np.ascontiguousarray(features, dtype=np.float32)
-        self.half_sq_norm32_ = (self.sq_norm_ / 2.0).astype(np.float32)
+        # Euclidean candidates are ranked in float32 (half the memory traffic), AP-major so
+        # a chunk's product reads only the rows of the APs its queries hear.
+        self.features32_t_ = np.ascontiguousarray(features.T, dtype=np.float32)
+        self.half_sq_norm_ = self.sq_norm_ / 2.0
+        self.half_sq_norm32_ = self.half_sq_norm_.astype(np.float32)
+        self.max_norm_ = float(np.sqrt(self.sq_norm_.max(initial=0.0)))
+        # Where each AP is heard: its fingerprints' mean position (weighted by the signal)
+        # along the survey's principal axis; the order in which queries are chunked.
+        weight = features.sum(axis=0)
+        centre = pos - pos.mean(axis=0)
+        axis = np.linalg.svd(centre, full_matrices=False)[2][0]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            self.ap_key_ = np.nan_to_num((features.T @ (centre @ axis)) / weight)
         return self
 
     def predict(self, rss_dbm: np.ndarray) -> WifiEstimate:
@@ -315,32 +331,48 @@ class WifiKnn:
         """k nearest fingerprints of shifted queries, in chunks. With folds, a query never
         sees the fingerprints of its own fold (cross-validation on the fitted survey)."""
         f = self.features_.shape[0]
-        chunk = max(1, _CHUNK_ELEMENTS // f)
+        chunk = max(1, min(_CHUNK_ELEMENTS // f, _CHUNK_QUERIES))
+        # Queries heard near each other share APs: chunking them together keeps the APs a
+        # chunk hears (the Euclidean product's inner dimension) few. Order only; every
+        # query's answer is independent of its chunk.
+        order = np.argsort(self.ap_key_[np.argmax(q_all, axis=1)], kind="stable")
         idx = np.empty((q_all.shape[0], k), dtype=np.int64)
         dist = np.empty((q_all.shape[0], k))
         for start in range(0, q_all.shape[0], chunk):
-            sl = slice(start, start + chunk)
+            rows = order[start : start + chunk]
             exclude = None
             if query_folds is not None:
-                exclude = query_folds[sl, None] == fit_folds[None, :]
-            idx[sl], dist[sl] = self._kneighbors(q_all[sl], k, exclude=exclude)
+                exclude = query_folds[rows, None] == fit_folds[None, :]
+            idx[rows], dist[rows] = self._kneighbors(q_all[rows], k, exclude=exclude)
         return idx, dist
 
     # ------------------------------------------------------------------ internals
 
+    def _euclidean_ranking(self, Q: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+        """(c, width) values ``|x|^2 / 2 - q.x`` that order a query's fingerprints like
+        ``|q - x|^2 = |q|^2 - 2 q.x + |x|^2`` does, inf beyond the f fingerprints, and (c,)
+        bounds of their rounding error."""
+        c, f = Q.shape[0], self.features_.shape[0]
+        rank = np.empty((c, width), dtype=np.float32)
+        rank[:, f:] = np.inf
+        # A float32 BLAS product over the APs the chunk hears only (q.x has no other terms);
+        # for one query it is a product of ~20 rows, cheaper than a sparse product's setup.
+        heard = np.flatnonzero((Q > 0).any(axis=0))
+        n_terms = heard.size
+        np.matmul(np.asarray(Q[:, heard], dtype=np.float32), self.features32_t_[heard],
+                  out=rank[:, :f])
+        np.subtract(self.half_sq_norm32_[None, :], rank[:, :f], out=rank[:, :f])
+        # Every term of q.x is >= 0, so a sum of n products of rounded inputs is within
+        # (n + 3) u q.x of the exact one (any summation order), q.x <= |q| max|x|; rounding
+        # |x|^2 / 2 and the difference add u (|x|^2 / 2 + q.x) each. A margin on top.
+        u = np.finfo(np.float32).eps / 2.0
+        q_norm = np.sqrt(np.einsum("ca,ca->c", Q, Q))
+        tol = (n_terms + 8) * u * (self.max_norm_**2 / 2.0 + q_norm * self.max_norm_)
+        return rank, tol
+
     def _ranking(self, Q: np.ndarray) -> np.ndarray:
-        """(c, f) values that order the fingerprints like the metric does."""
-        if self.metric == "euclidean":
-            # Sparse x sparse product: only pairs of (query, fingerprint) sharing an AP cost.
-            # |q - x|^2 = |q|^2 - 2 q.x + |x|^2 ranks like |x|^2 / 2 - q.x within a query's row.
-            if Q.shape[0] < _DENSE_RANKING_MIN_QUERIES:
-                # A few queries: a sparse product touches only the fingerprints sharing an AP.
-                rank = (sparse.csr_matrix(Q) @ self.by_ap_.T).toarray().astype(np.float32)
-            else:
-                # Many: one float32 BLAS product (half the memory traffic of float64).
-                rank = np.asarray(Q, dtype=np.float32) @ self.features32_.T
-            np.subtract(self.half_sq_norm32_[None, :], rank, out=rank)
-            return rank  # float32: a ranking, not a distance
+        """(c, f) values that order the fingerprints like the metric does (Manhattan and
+        Bray-Curtis)."""
         heard_cols = np.flatnonzero((Q > 0).any(axis=0))
         q_sum = Q.sum(axis=1)
         # Manhattan numerator: u + v - 2 sum(min(u, v)) over the APs both hear.
@@ -384,20 +416,62 @@ class WifiKnn:
     def _kneighbors(
         self, Q: np.ndarray, k: int, *, exclude: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
-        rank = self._ranking(Q)
-        f = rank.shape[1]
-        if self.metric != "euclidean":  # only ratios (Bray-Curtis) can be 0/0
-            rank[np.isnan(rank)] = np.inf
-        if exclude is not None:
-            rank[exclude] = np.inf
-        if k < f:
-            part = _k_smallest_lowest_index(rank, k)
-        else:
+        f = self.features_.shape[0]
+        if k >= f:  # every fingerprint (as before: a fold exclusion cannot leave k of them)
             part = np.broadcast_to(np.arange(f), (Q.shape[0], f)).copy()
+        elif self.metric == "euclidean":
+            blocks = max(_RANK_BLOCKS, k)
+            rank, tol = self._euclidean_ranking(Q, blocks * -(-f // blocks))
+            if exclude is not None:
+                rank[:, :f][exclude] = np.inf
+            rows, cols = _candidates_of_k_nearest(rank, k, tol, blocks=blocks)
+            return self._nearest_candidates(Q, rows, cols, k)
+        else:
+            rank = self._ranking(Q)
+            rank[np.isnan(rank)] = np.inf  # only ratios (Bray-Curtis) can be 0/0
+            if exclude is not None:
+                rank[exclude] = np.inf
+            part = _k_smallest_lowest_index(rank, k)
         dist = self._exact_distances(Q, part)
         order = _sort_rows(dist, part)
         rows = np.arange(Q.shape[0])[:, None]
         return part[rows, order], dist[rows, order]
+
+    def _nearest_candidates(
+        self, Q: np.ndarray, rows: np.ndarray, cols: np.ndarray, k: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Per query row, the k candidates (rows[i], cols[i]) nearest by the exact distance,
+        ties by fingerprint index: (c, k) indices and distances, nearest first.
+
+        The candidates are first ranked again in float64 over the APs each query hears
+        (as ``_candidates_of_k_nearest`` does, with float64's rounding), so the exact
+        distances (all APs) are computed for little more than the k nearest.
+        """
+        heard = Q > 0
+        m = max(1, int(heard.sum(axis=1).max()))
+        ap = np.argsort(~heard, axis=1, kind="stable")[:, :m]  # heard APs first
+        q_ap = np.take_along_axis(Q, ap, axis=1)  # 0 past the heard ones
+        dot = np.einsum("pm,pm->p", q_ap[rows], self.features_[cols[:, None], ap[rows]])
+        rank = self.half_sq_norm_[cols] - dot
+        u = np.finfo(float).eps / 2.0
+        q_norm = np.sqrt(np.einsum("ca,ca->c", Q, Q))
+        tol = (m + 8) * u * (self.max_norm_**2 / 2.0 + q_norm * self.max_norm_)
+        order = np.lexsort((rank, rows))
+        counts = np.bincount(rows, minlength=Q.shape[0])
+        first = np.cumsum(counts) - counts
+        kth = rank[order[first + k - 1]]
+        keep = rank <= kth[rows] + 2.0 * tol[rows]
+        rows, cols = rows[keep], cols[keep]
+        dist = np.empty(rows.size)
+        for start in range(0, rows.size, _PAIR_CHUNK):
+            sl = slice(start, start + _PAIR_CHUNK)
+            diff = Q[rows[sl]] - self.features_[cols[sl]]
+            dist[sl] = np.sqrt(np.einsum("na,na->n", diff, diff))
+        order = np.lexsort((cols, dist, rows))
+        counts = np.bincount(rows, minlength=Q.shape[0])
+        first = np.cumsum(counts) - counts
+        pick = order[first[:, None] + np.arange(k)[None, :]]
+        return cols[pick], dist[pick]
 
     def _weights(self, dist: np.ndarray) -> np.ndarray:
         if not self.weighted:
@@ -493,6 +567,32 @@ def _shares(Q: np.ndarray, features: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """(q, n) bool: whether fingerprint idx[i, j] hears some AP that query i hears."""
     heard = (Q > 0).astype(np.float64)
     return np.einsum("qa,qka->qk", heard, (features[idx] > 0)) > 0
+
+
+def _candidates_of_k_nearest(
+    rank: np.ndarray, k: int, tol: np.ndarray, *, blocks: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) of every entry that may be among its row's k smallest exact values.
+
+    rank : (c, s * blocks), each entry within ``tol`` (c,) of the exact value, inf where
+    there is no candidate. Column j belongs to block j % blocks (strided, so that runs of
+    similar fingerprints, such as a survey's repeated scans, spread over many blocks). The
+    k-th smallest of a row's block minima, t, has k entries <= t, so the k-th smallest
+    exact value is <= t + tol, and each of the k smallest (and everything tied with them)
+    is <= t + 2 tol in ``rank``: those are kept. Only the blocks whose minimum passes are
+    looked at; a reduction and a small partition replace a partition of the whole row.
+    """
+    c, width = rank.shape
+    by_block = rank.reshape(c, width // blocks, blocks)
+    minima = by_block.min(axis=1)
+    t = np.partition(minima, k - 1, axis=1)[:, k - 1]
+    limit = (t + 2.0 * tol).astype(rank.dtype)
+    # Rounding the limit to the rank's type may lower it by an ulp: step up once.
+    limit = np.nextafter(limit, np.inf)
+    b_row, b_col = np.nonzero(minima <= limit[:, None])
+    values = by_block[b_row, :, b_col]
+    hit, offset = np.nonzero((values <= limit[b_row, None]) & (values < np.inf))
+    return b_row[hit], offset * blocks + b_col[hit]
 
 
 def _k_smallest_lowest_index(rank: np.ndarray, k: int) -> np.ndarray:

@@ -40,10 +40,88 @@ def test_positions_equal_scikit_learn_on_one_floor(metric, representation):
     assert np.array_equal(np.sort(est.neighbor_indices, 1), np.sort(sk_idx, 1))
 
 
-def test_chunked_prediction_is_identical(monkeypatch):
+def brute_force_neighbors(features, queries, k, *, allowed=None):
+    """(indices, distances) of the k nearest rows by the direct Euclidean distance, ties by
+    the lower row; allowed (q, f) bool limits each query's rows."""
+    f = features.shape[0]
+    idx = np.empty((queries.shape[0], k), dtype=np.int64)
+    dist = np.empty((queries.shape[0], k))
+    for i, q in enumerate(queries):
+        d = np.sqrt(np.sum((features - q) ** 2, axis=1))
+        rows = np.arange(f) if allowed is None else np.flatnonzero(allowed[i])
+        idx[i] = rows[np.lexsort((rows, d[rows]))][:k]
+        dist[i] = d[idx[i]]
+    return idx, dist
+
+
+def survey_with_duplicates(*, seed=10):
+    """Fingerprints with repeated scans (some before, some after their copy), scans that
+    heard nothing, and queries that repeat survey scans (distance-0 ties)."""
+    rng = np.random.default_rng(seed)
+    rss, pos, floors = make_survey(n_fp=150, n_aps=40, seed=seed)
+    rss = np.concatenate([rss, rss[rng.integers(0, 150, 60)], np.full((5, 40), np.nan)])
+    perm = rng.permutation(rss.shape[0])
+    rss = rss[perm]
+    pos = rng.uniform(0.0, 50.0, (rss.shape[0], 2))
+    floors = np.array(["f0"] * rss.shape[0], dtype=object)
+    fresh, _, _ = make_survey(n_fp=40, n_aps=40, seed=seed + 1)
+    repeats = rss[rng.integers(0, rss.shape[0], 20)]
+    queries = np.concatenate([fresh, repeats, np.full((2, 40), np.nan)])
+    return rss, pos, floors, queries
+
+
+@pytest.mark.parametrize("k", [1, 4, 9])
+def test_euclidean_neighbors_equal_brute_force_with_duplicates_and_ties(k):
+    rss, pos, floors, queries = survey_with_duplicates()
+    knn = WifiKnn(n_neighbors=k).fit(rss, pos, floors)
+    expected_idx, expected_dist = brute_force_neighbors(
+        knn.transform(rss), knn.transform(queries), k
+    )
+    batched = knn.kneighbors(queries)
+    one_by_one = [knn.kneighbors(q[None, :]) for q in queries]
+    for idx, dist in (batched, tuple(np.concatenate(parts) for parts in zip(*one_by_one))):
+        np.testing.assert_array_equal(idx, expected_idx)
+        np.testing.assert_allclose(dist, expected_dist, rtol=1e-12, atol=1e-12)
+
+
+def test_euclidean_neighbors_are_not_reordered_by_ranking_rounding():
+    # Row 2i is query i moved by 1e-9 dBm, row 2i + 1 equals it: their rankings differ by
+    # far less than float32 or even float64 resolves (a tie would go to the lower row), yet
+    # 2i + 1 is the nearest.
+    rss, _, _ = make_survey(n_fp=300, seed=12)
+    queries = rss[:40]
+    moved = queries + np.where(np.isnan(queries), 0.0, 1e-9)
+    survey = np.concatenate([np.stack([moved, queries], axis=1).reshape(80, -1), rss[40:]])
+    knn = WifiKnn(n_neighbors=1, representation="positive").fit(
+        survey, np.zeros((survey.shape[0], 2)), ["f0"] * survey.shape[0]
+    )
+    for batch in (queries, queries[:3]):
+        idx, dist = knn.kneighbors(batch)
+        np.testing.assert_array_equal(idx[:, 0], 2 * np.arange(batch.shape[0]) + 1)
+        np.testing.assert_array_equal(dist[:, 0], 0.0)
+
+
+def test_out_of_fold_neighbors_equal_brute_force():
+    rss, pos, floors, queries = survey_with_duplicates(seed=13)
+    knn = WifiKnn(n_neighbors=3).fit(rss, pos, floors)
+    f = rss.shape[0]
+    # fold 1: 4 fingerprints (0, 64, 128, 192), which share one of the ranking's strided
+    # blocks, so fold-0 queries have fewer candidate blocks than k
+    fit_folds = (np.arange(f) % wifi_module._RANK_BLOCKS == 0).astype(int)
+    query_folds = np.arange(queries.shape[0]) % 2
+    Q = knn.transform(queries) - knn._base()
+    idx, dist = knn._neighbors_batched(Q, 3, query_folds=query_folds, fit_folds=fit_folds)
+    allowed = query_folds[:, None] != fit_folds[None, :]
+    expected_idx, expected_dist = brute_force_neighbors(knn.features_, Q, 3, allowed=allowed)
+    np.testing.assert_array_equal(idx, expected_idx)
+    np.testing.assert_allclose(dist, expected_dist, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("metric", ["euclidean", "braycurtis"])
+def test_chunked_prediction_is_identical(monkeypatch, metric):
     rss, pos, floors = make_survey(seed=3, floors=("a", "b"))
     queries, _, _ = make_survey(n_fp=50, seed=4)
-    knn = WifiKnn(metric="braycurtis").fit(rss, pos, floors)
+    knn = WifiKnn(metric=metric).fit(rss, pos, floors)
     whole = knn.predict(queries)
     monkeypatch.setattr(wifi_module, "_CHUNK_ELEMENTS", 7 * rss.shape[0])  # 7 queries a chunk
     chunked = knn.predict(queries)

@@ -20,6 +20,7 @@ runs one engine per process behind a single consumer.
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 
@@ -99,6 +100,9 @@ class EngineSettings:
     # Parameters for "diagnostics" (the document `locus model train-nlos --out` writes); None
     # = the shipped model.
     nlos_model: dict | None = None
+    # A window assembled from a tag's successive single ranges to one anchor spans at most
+    # this long (a tag walking at 1 m/s moves a metre); older ranges are not used.
+    window_max_span_s: float = 1.0
     tracker: TrackerSettings = field(default_factory=TrackerSettings)
 
     def __post_init__(self):
@@ -211,6 +215,9 @@ class _TagState:
     last_uwb_fix_s: float = -np.inf
     wifi_s: float = -np.inf
     wifi: _Estimate | None = None
+    # The tag's latest ranges per anchor, (timestamp_s, distance_m), newest last: the window
+    # seed 001's SVM classifies when a report does not carry its own ``samples_m``.
+    ranges: dict[str, deque] = field(default_factory=dict)
 
 
 class Engine:
@@ -325,11 +332,15 @@ class MethodEngine:
                 by_floor.setdefault(str(values[np.argmax(counts)]), []).append(i)
         return by_floor
 
-    def _window_nlos(self, model: SiteModel, floor: FloorModel, reports: list[UwbReport], ranges_m: np.ndarray):
+    def _window_nlos(self, model: SiteModel, floor: FloorModel, reports: list[UwbReport], ranges_m: np.ndarray,
+                     *, history: bool = True):
         """Seed 001's screen where it applies: (n, m) P(NLOS) in {0, 1} from the anchor's SVM
-        for every range carrying a window of ``samples_m`` (NaN elsewhere), and the ranges
-        with each classified window's mean in place of its distance (seed 001: "a LOS
-        window contributes its mean range")."""
+        for every range with a window (NaN elsewhere), and the ranges with each classified
+        window's mean in place of its distance (seed 001: "a LOS window contributes its mean
+        range"). A range's window is its ``samples_m`` when it carries k of them; otherwise,
+        with ``history``, the tag's last k ranges to that anchor (this one included) when
+        they span at most ``window_max_span_s``: a gateway that reports one range per round
+        still gets seed 001's classification once the tag has ranged k times."""
         n, m = ranges_m.shape
         p_nlos = np.full((n, m), np.nan)
         svm = model.window_svm
@@ -338,13 +349,24 @@ class MethodEngine:
         k = svm.window
         rows, cols, windows = [], [], []
         for row, report in enumerate(reports):
+            state = self._tags.setdefault(report.tag_id, _TagState()) if history else None
             for reading in report.ranges:
                 where = model.anchor_floor.get(reading.anchor_id)
-                if reading.samples_m is None or len(reading.samples_m) < k or where is None or where[0] != floor.id:
+                if where is None or where[0] != floor.id:
+                    continue
+                window = None
+                if reading.samples_m is not None and len(reading.samples_m) >= k:
+                    window = reading.samples_m[-k:]
+                elif state is not None:
+                    past = state.ranges.setdefault(reading.anchor_id, deque(maxlen=k))
+                    past.append((report.timestamp_s, reading.distance_m))
+                    if len(past) == k and report.timestamp_s - past[0][0] <= self.settings.window_max_span_s:
+                        window = [d for _, d in past]
+                if window is None:
                     continue
                 rows.append(row)
                 cols.append(where[1])
-                windows.append(reading.samples_m[-k:])
+                windows.append(window)
         if not windows:
             return p_nlos, ranges_m
         windows_m = np.array(windows, dtype=float)
@@ -607,7 +629,7 @@ class MethodEngine:
             floor = model.floors[floor_id]
             batch = [reports[i] for i in rows]
             ranges, rx, fp, heights = self._arrays(model, floor, batch)
-            p_window, window_ranges = self._window_nlos(model, floor, batch, ranges)
+            p_window, window_ranges = self._window_nlos(model, floor, batch, ranges, history=False)
             screened = self._screen(floor, window_ranges, rx, fp, heights, rule_only=True, p_window=p_window)
             rows = np.asarray(rows)
             error_m[rows] = np.linalg.norm(screened.solution.position_m[:, :2] - truth[rows], axis=1)

@@ -127,3 +127,34 @@ def test_selection_tau_is_chosen_on_the_survey_unless_set(lobby):
     assert tau["mean_error_m"] == min(errors) <= min(errors[0], errors[-1])
     fixed = Engine(lambda _: model, EngineSettings(method="selection", selection_tau=0.8))
     assert fixed._engine("selection").selection_tau(model) == {"tau": 0.8, "source": "setting"}
+
+
+def _as_single_ranges(line: dict, *, dt_s: float) -> list[dict]:
+    """One window-carrying report as the k single-range rounds a plain gateway would send."""
+    k = len(line["ranges"][0]["samples_m"])
+    return [{**line, "timestamp": line["timestamp"] + j * dt_s,
+             "ranges": [{"anchor_id": r["anchor_id"], "distance_m": r["samples_m"][j],
+                         "rx_power_dbm": r["rx_power_dbm"], "fp_power_dbm": r["fp_power_dbm"]}
+                        for r in line["ranges"] if len(r["samples_m"]) == k]}
+            for j in range(k)]
+
+
+def test_window_svm_assembles_windows_from_a_tags_successive_ranges(lobby):
+    doc, train, test = lobby
+    settings = _with("window_svm")
+    lines = [line for line in test if line["kind"] == "uwb"
+             and len({len(r["samples_m"]) for r in line["ranges"]}) == 1][:12]
+    whole = evaluate(doc, train, lines, method="filtered_lss", settings=settings).fixes
+    rule = evaluate(doc, train, lines, method="filtered_lss", settings=_with("rule")).fixes
+    assert any(w.nlos_anchors != r.nlos_anchors for w, r in zip(whole, rule))  # the SVM decides
+    for line, expected in zip(lines, whole):
+        fast = evaluate(doc, train, _as_single_ranges(line, dt_s=0.05), method="filtered_lss",
+                        settings=settings).fixes[-1]
+        assert fast.nlos_anchors == expected.nlos_anchors
+        assert (fast.x_m, fast.y_m) == pytest.approx((expected.x_m, expected.y_m), abs=1e-6)
+        # Rounds spread over 4.5 s are too old to be one window: the rule judges them.
+        slow = evaluate(doc, train, _as_single_ranges(line, dt_s=0.5), method="filtered_lss",
+                        settings=settings).fixes[-1]
+        last = _as_single_ranges(line, dt_s=0.5)[-1]
+        alone = evaluate(doc, train, [last], method="filtered_lss", settings=_with("rule")).fixes[-1]
+        assert (slow.x_m, slow.y_m) == pytest.approx((alone.x_m, alone.y_m), abs=1e-9)

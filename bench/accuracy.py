@@ -176,13 +176,19 @@ def seed003(quick: bool) -> dict:
     return out
 
 
-def real(quick: bool) -> dict:
+# Seed 001's and 002's reference-point classifiers on UJIIndoorLoc (933 RPs; the MLP trains
+# four times, once on the map and three times for its out-of-fold accuracy: ~15 minutes).
+RP_CLASSIFIER_METHODS = ("wifi_rp_knn", "wifi_gauss", "wifi_dnn")
+
+
+def real(quick: bool, rp_classifiers: bool = False) -> dict:
     from app.datasets import convert
 
     out: dict = {}
     work = Path(tempfile.mkdtemp(prefix="locus-accuracy-"))
+    uji_methods = ("auto", "wifi") + (RP_CLASSIFIER_METHODS if rp_classifiers else ())
     sources = {
-        "ujiindoorloc": (DATASETS / "ujiindoorloc" / "UJIIndoorLoc.zip", ("auto", "wifi")),
+        "ujiindoorloc": (DATASETS / "ujiindoorloc" / "UJIIndoorLoc.zip", uji_methods),
         "uwb-kolakowski-2018": (DATASETS / "uwb-kolakowski-2018" / "ranges.csv", ("auto", "uwb", "lss", "llse")),
         "uwb-librsf-indoor": (DATASETS / "uwb-librsf-indoor", ("auto",)),
     }
@@ -249,9 +255,12 @@ def main() -> None:
     parser.add_argument("--markdown", action="store_true")
     parser.add_argument("--quick", action="store_true", help="fewer densities and test points")
     parser.add_argument("--only", choices=["crlb", "seed000", "seed001", "seed003", "real"], action="append")
+    parser.add_argument("--rp-classifiers", action="store_true",
+                        help=f"also run {', '.join(RP_CLASSIFIER_METHODS)} on UJIIndoorLoc (slow)")
     args = parser.parse_args()
     started = time.monotonic()
-    parts = {"crlb": crlb, "seed000": seed000, "seed001": seed001, "seed003": seed003, "real": real}
+    parts = {"crlb": crlb, "seed000": seed000, "seed001": seed001, "seed003": seed003,
+             "real": lambda quick: real(quick, args.rp_classifiers)}
     result = {name: fn(args.quick) for name, fn in parts.items() if not args.only or name in args.only}
     result["seconds"] = round(time.monotonic() - started, 1)
     if args.markdown and not args.only:

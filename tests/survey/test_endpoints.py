@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import json
 
+import httpx
+import pytest
+
 from tests.factories import ranges_for, rss_for, square_room_deployment
 
 
@@ -59,3 +62,45 @@ def test_a_line_must_hold_exactly_one_distance_form(client, site_id):
     twice = {"kind": "uwb_fingerprint", "zone": "west", "ranges": ranges_for(doc, 2.0, 3.0) * 2}
     r = post_lines(client, site_id, [twice])
     assert r.status_code == 422 and "appears twice" in r.text
+
+
+def test_a_server_with_window_svms_locates_as_locus_eval_does(database_url, site_id):
+    """Seed 001 end to end: survey windows uploaded over HTTP train the site's SVMs, and
+    reports carrying windows get the same fixes and NLOS flags as `locus eval` gives."""
+    import numpy as np
+
+    from app.config import Settings
+    from app.evaluation.runner import evaluate
+    from app.simulation import scenarios
+    from tests.conftest import drain, start_server
+
+    doc = scenarios.nlos_lobby()
+    doc["site"]["id"] = site_id
+    channel = scenarios.CHANNELS["nlos_lobby"]
+    rng = np.random.default_rng(3)
+    train = [{**line, "site_id": site_id} for line in scenarios.survey_lines(
+        doc, density_per_m2=0.2, rng=rng, channel=channel, windows_per_rp=2, samples_per_range=10)]
+    test = [{**line, "site_id": site_id} for line in scenarios.test_lines(
+        doc, rng=rng, n_per_rp=1, channel=channel, samples_per_range=10, wifi=False)][:20]
+    settings = {"method": "filtered_lss", "nlos_classifier": "window_svm"}
+    server, thread, live = start_server(database_url, **settings)
+    try:
+        with httpx.Client(base_url=live.base_url, timeout=30) as c:
+            assert c.put(f"/api/v1/sites/{site_id}/deployment", json=doc).status_code == 200
+            r = post_lines(c, site_id, train)
+            assert r.status_code == 200, r.text
+            reports = [{k: v for k, v in line.items() if k not in ("kind", "truth")} for line in test]
+            assert c.post("/api/v1/measurements/uwb", json=reports).status_code == 202
+            drain(live)
+            served = {f["tag_id"]: f for f in c.get(f"/api/v1/sites/{site_id}/positions/latest").json()["positions"]}
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
+    result = evaluate(doc, train, test, method="filtered_lss",
+                      settings=Settings(database_url="sqlite://", **settings))
+    expected = {f.tag_id: f for f in result.fixes if f is not None}
+    assert set(served) == set(expected) and len(served) == 20
+    assert any(f.nlos_anchors for f in expected.values())
+    for tag, fix in expected.items():
+        assert served[tag]["nlos_anchors"] == fix.nlos_anchors
+        assert (served[tag]["x_m"], served[tag]["y_m"]) == pytest.approx((fix.x_m, fix.y_m), abs=1e-3)

@@ -85,19 +85,9 @@ def crlb(quick: bool) -> dict:
     return {"rows": rows, "worst_ratio": max(r["ratio"] for r in rows)}
 
 
-def seed000(quick: bool) -> dict:
-    doc = scenarios.five_room_flat()
-    densities = [25.0, 6.25] if quick else [100.0, 50.0, 25.0, 12.5, 6.25]
-    n_points = 150 if quick else 500
-    # Seed 000 §4.2: fingerprints and test vectors are each the mean of five ranging rounds.
-    rounds = scenarios.SEED000_ROUNDS
-    tests = {p: scenarios.test_lines(doc, rng=np.random.default_rng(100 + p), plos=p, n_points=n_points, wifi=False,
-                                     samples_per_range=rounds)
-             for p in (3, 2, 1, 0)}
+def _seed000_rows(doc, tests: dict, trains: dict) -> list[dict]:
     rows = []
-    for density in densities:
-        train = scenarios.survey_lines(doc, density_per_m2=density, rng=np.random.default_rng(7),
-                                       rounds_per_point=rounds)
+    for density, train in trains.items():
         for p, test in tests.items():
             row = {"case": f"{p}-PLOS", "density_f_m2": density,
                    "paper_faul_mde_cm": PAPER_FAUL[p][density][0] if density in PAPER_FAUL[p] else None,
@@ -108,8 +98,33 @@ def seed000(quick: bool) -> dict:
                 row[f"{method}_mde_cm"], row[f"{method}_rmse_cm"] = cm(s["mde_m"]), cm(s["rmse_m"])
                 row[f"{method}_zone_hit"] = s["zone_hit_rate"]
             rows.append(row)
-    return {"rows": rows, "setup": f"simulated 80 m2 flat, {n_points} test points per case, tests fixed across "
-                                   f"densities, fingerprints and test vectors means of {rounds} rounds (seed 000 §4.2)"}
+    return rows
+
+
+def seed000(quick: bool) -> dict:
+    """Seed 000 §4.2 as the paper ran it: a 20 x 36 grid at 10 cm in zone Z7, each point's
+    fingerprint and test vector the means of 5 ranging rounds, lower densities by thinning the
+    grid, the other zones surveyed at 25 f/m2 (random points) for zone identification; then
+    the whole flat surveyed at random points of the given density, tested at random points."""
+    doc = scenarios.five_room_flat()
+    densities = [25.0, 6.25] if quick else [100.0, 50.0, 25.0, 12.5, 6.25]
+    rounds = scenarios.SEED000_ROUNDS
+    grid = scenarios.seed000_grid()
+    grid_tests = {p: scenarios.test_lines(doc, rng=np.random.default_rng(100 + p), plos=p, points=grid, wifi=False,
+                                          samples_per_range=rounds) for p in (3, 2, 1, 0)}
+    grid_trains = {d: scenarios.survey_lines(doc, density_per_m2=25.0, rng=np.random.default_rng(7),
+                                             rounds_per_point=rounds, points={"Z7": scenarios.seed000_grid(d)})
+                   for d in densities}
+    n_points = 150 if quick else 500
+    flat_densities = [25.0, 6.25]
+    flat_tests = {p: scenarios.test_lines(doc, rng=np.random.default_rng(200 + p), plos=p, n_points=n_points,
+                                          wifi=False, samples_per_range=rounds) for p in (3, 2, 1, 0)}
+    flat_trains = {d: scenarios.survey_lines(doc, density_per_m2=d, rng=np.random.default_rng(8),
+                                             rounds_per_point=rounds) for d in flat_densities}
+    return {"rows": _seed000_rows(doc, grid_tests, grid_trains),
+            "setup": f"Z7 grid of seed 000 §4.2: {len(grid)} test points per case, means of {rounds} rounds",
+            "whole_flat": {"rows": _seed000_rows(doc, flat_tests, flat_trains),
+                           "setup": f"whole flat, random survey points, {n_points} random test points per case"}}
 
 
 # Seed 001's rows as the paper ran them (its SVMs on windows of 10 ranges decide LOS, its
@@ -213,13 +228,16 @@ def markdown(result: dict) -> str:
              "| position | RMSE (m) | CRLB (m) | ratio |", "|---|---|---|---|"]
     for r in result["crlb"]["rows"]:
         lines.append(f"| ({r['x_m']}, {r['y_m']}) | {r['rmse_m']} | {r['crlb_m']} | {r['ratio']} |")
-    lines += ["", "### Seed 000 (FAUL): MDE / RMSE in cm, simulated five-room flat", "",
-             "| case | f/m2 | paper FAUL | Locus FAUL | Locus C-kNN (paper) | Locus auto |", "|---|---|---|---|---|---|"]
-    for r in result["seed000"]["rows"]:
-        paper = f"{r['paper_faul_mde_cm']}/{r['paper_faul_rmse_cm']}" if r["paper_faul_mde_cm"] else "-"
-        cknn_paper = f" ({r['paper_cknn_mde_cm']})" if r["paper_cknn_mde_cm"] else ""
-        lines.append(f"| {r['case']} | {r['density_f_m2']:g} | {paper} | {r['faul_mde_cm']}/{r['faul_rmse_cm']} | "
-                     f"{r['knn_distance_mde_cm']}/{r['knn_distance_rmse_cm']}{cknn_paper} | {r['auto_mde_cm']}/{r['auto_rmse_cm']} |")
+    for title, part in (("Z7 test grid as in the paper (Tables 2, 4)", result["seed000"]),
+                        ("whole flat, random survey and test points", result["seed000"]["whole_flat"])):
+        lines += ["", f"### Seed 000 (FAUL), {title}: MDE / RMSE in cm", "",
+                  "| case | f/m2 | paper FAUL | Locus FAUL | Locus C-kNN (paper) | Locus auto |", "|---|---|---|---|---|---|"]
+        for r in part["rows"]:
+            paper = f"{r['paper_faul_mde_cm']}/{r['paper_faul_rmse_cm']}" if r["paper_faul_mde_cm"] else "-"
+            cknn_paper = f" ({r['paper_cknn_mde_cm']})" if r["paper_cknn_mde_cm"] else ""
+            lines.append(f"| {r['case']} | {r['density_f_m2']:g} | {paper} | {r['faul_mde_cm']}/{r['faul_rmse_cm']} | "
+                         f"{r['knn_distance_mde_cm']}/{r['knn_distance_rmse_cm']}{cknn_paper} | "
+                         f"{r['auto_mde_cm']}/{r['auto_rmse_cm']} |")
     for name, title in (("los_hall", "LOS hall (Table II)"), ("nlos_lobby", "NLOS lobby (Table V)")):
         lines += ["", f"### Seed 001, {title}: mean / variance / worst of per-point errors (m)", "",
                   "| method | paper | Locus |", "|---|---|---|"]

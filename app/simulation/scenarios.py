@@ -51,6 +51,7 @@ __all__ = [
     "CHANNELS",
     "DEFAULT_T0_S",
     "SEED000_ROUNDS",
+    "seed000_grid",
     "SEED000_SITES",
     "SEED001_SAMPLES_PER_RANGE",
     "SEED001_SITES",
@@ -336,6 +337,23 @@ SEED001_SITES = ("los_hall", "nlos_lobby")
 #: ranging rounds at its point.
 SEED000_SITES = ("five_room_flat",)
 SEED000_ROUNDS = 5
+
+
+def seed000_grid(density_per_m2: float | None = None) -> np.ndarray:
+    """Seed 000 §4.2's test grid in zone Z7 of :func:`five_room_flat`: 20 x 36 points 10 cm
+    apart (2.0 x 3.6 m, 100 points/m2), as (720, 2) xy; with ``density_per_m2`` the subset a
+    survey of that density keeps (50: a checkerboard, 25: every other row and column, 12.5:
+    a checkerboard of those, 6.25: every fourth row and column)."""
+    i, j = np.meshgrid(np.arange(20), np.arange(36), indexing="ij")
+    i, j = i.ravel(), j.ravel()
+    keep = {None: np.ones(i.size, bool), 100.0: np.ones(i.size, bool), 50.0: (i + j) % 2 == 0,
+            25.0: (i % 2 == 0) & (j % 2 == 0),
+            12.5: (i % 2 == 0) & (j % 2 == 0) & ((i // 2 + j // 2) % 2 == 0),
+            6.25: (i % 4 == 0) & (j % 4 == 0)}
+    if density_per_m2 not in keep:
+        raise ValueError(f"Expected density_per_m2 in {sorted(k for k in keep if k)}, got {density_per_m2}")
+    xy = np.column_stack([7.75 + 0.1 * i, 0.45 + 0.1 * j])
+    return xy[keep[density_per_m2]]
 SEED001_SAMPLES_PER_RANGE = 10
 SEED001_WINDOWS_PER_RP = 5
 
@@ -489,6 +507,7 @@ def survey_lines(
     wifi_channel: WifiChannel | None = None,
     scans_per_rp: int = 5,
     rounds_per_point: int = 1,
+    points: dict[str, np.ndarray] | None = None,
     windows_per_rp: int = 0,
     samples_per_range: int = 10,
     tag_id: str = "surveyor",
@@ -505,6 +524,8 @@ def survey_lines(
     no coordinates. Vectors with fewer than 3 distances are not written. With
     ``rounds_per_point`` > 1 each vector is the mean of that many ranging rounds at its
     point (seed 000 §4.2 averages five), an anchor counted where any round measured it.
+    ``points`` ({zone id: (n, 2) xy}) surveys those zones at the given points instead of
+    random ones (seed 000 §4.2's grid in Z7).
 
     WiFi: ``scans_per_rp`` ``wifi_fingerprint`` scans at each reference point when the
     floor has APs with positions (survey device: no device offset).
@@ -524,7 +545,8 @@ def survey_lines(
         for zone in site.zones:
             floor = zone["floor"]
             poly = np.asarray(zone["polygon"], float)
-            n = int(round(density_per_m2 * polygon_area_m2(poly)))
+            given = None if points is None else points.get(zone["id"])
+            n = len(given) if given is not None else int(round(density_per_m2 * polygon_area_m2(poly)))
             if n == 0:
                 continue
             present = site.anchors_on(floor, role="primary")
@@ -533,7 +555,7 @@ def survey_lines(
                             if site.anchor_by_id[a].get("role") == "secondary"]
             if not present:
                 continue
-            xy = sample_in_polygon(poly, n, rng)
+            xy = np.asarray(given, float)[:, :2] if given is not None else sample_in_polygon(poly, n, rng)
             rounds = max(int(rounds_per_point), 1)
             tags = np.repeat(np.column_stack([xy, np.full(n, site.tag_z_m)]), rounds, axis=0)
             segs, _ = site.walls[floor]

@@ -272,3 +272,33 @@ def test_walk_lines_follow_a_smooth_track():
     t1 = np.array([[ln["truth"]["x_m"], ln["truth"]["y_m"]] for ln in uwb if ln["tag_id"] == "t1"])
     assert np.linalg.norm(np.diff(t1, axis=0), axis=1).max() <= 1.2 * 0.2 * 2 + 1e-6
     assert all(ln["truth"]["zone"] is not None for ln in lines)
+
+
+@pytest.mark.parametrize(("density", "count"), [(100.0, 720), (50.0, 360), (25.0, 180), (12.5, 90), (6.25, 45)])
+def test_seed000_grid_thins_to_the_density(density, count):
+    grid = scenarios.seed000_grid(density)
+    assert grid.shape == (count, 2)
+    full = scenarios.seed000_grid()
+    assert full[:, 0].min() == pytest.approx(7.75) and full[:, 0].max() == pytest.approx(9.65)
+    assert full[:, 1].max() - full[:, 1].min() == pytest.approx(3.5)
+    # Evenly thinned: the nearest neighbour of every kept point is at the density's spacing.
+    d = np.linalg.norm(grid[:, None] - grid[None], axis=2) + np.eye(count) * 1e9
+    spacing = {100.0: 0.1, 50.0: 0.1 * np.sqrt(2), 25.0: 0.2, 12.5: 0.2 * np.sqrt(2), 6.25: 0.4}[density]
+    np.testing.assert_allclose(d.min(axis=1), spacing, atol=1e-9)
+    with pytest.raises(ValueError, match="density_per_m2"):
+        scenarios.seed000_grid(30.0)
+
+
+def test_survey_at_given_points_and_rounds():
+    doc = scenarios.five_room_flat()
+    grid = scenarios.seed000_grid(6.25)
+    lines = scenarios.survey_lines(doc, density_per_m2=1.0, rng=np.random.default_rng(0), rounds_per_point=5,
+                                   points={"Z7": grid}, wifi_channel=None)
+    z7 = [line for line in lines if line.get("zone") == "Z7"]
+    np.testing.assert_allclose(sorted((line["x_m"], line["y_m"]) for line in z7),
+                               sorted(map(tuple, np.round(grid, 4))))
+    # Five rounds average the LOS noise: P6's ranges scatter about sigma / sqrt(5).
+    p6 = next(a for a in doc["anchors"] if a["id"] == "P6")
+    err = [line["distances_m"][p6["index"]] - np.linalg.norm([line["x_m"] - p6["x_m"], line["y_m"] - p6["y_m"], 1.0])
+           for line in z7]
+    assert np.std(err) == pytest.approx(0.035 / np.sqrt(5), rel=0.35)

@@ -247,6 +247,8 @@ def cmd_dataset_convert(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from app.config import NLOS_CLASSIFIERS
+
     parser = argparse.ArgumentParser(prog="locus", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -300,6 +302,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--train", default=None)
     ev.add_argument("--test", required=True)
     ev.add_argument("--method", default="auto")
+    ev.add_argument("--nlos-classifier", choices=NLOS_CLASSIFIERS, default=None,
+                    help="how ranges are judged LOS/NLOS (default: LOCUS_NLOS_CLASSIFIER, else rule)")
     ev.add_argument("--json", action="store_true")
     ev.add_argument("--report", default=None, help="directory for the CDF plot and per-fix CSV")
     ev.set_defaults(func=cmd_eval)

@@ -8,6 +8,9 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+#: How a range is judged LOS/NLOS (LOCUS_NLOS_CLASSIFIER, ``locus eval --nlos-classifier``).
+NLOS_CLASSIFIERS = ("rule", "diagnostics", "window_svm")
+
 
 class Settings(BaseSettings):
     """Server settings. Each field is the environment variable ``LOCUS_<NAME>``."""

@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from app.config import Settings
 from app.errors import LocusError
 from app.evaluation.progress import ProgressBar
 from app.evaluation.report import write_report
@@ -44,7 +45,9 @@ def run_eval(args: argparse.Namespace) -> int:
         train = read_jsonl(Path(args.train)) if args.train else []
         test = read_jsonl(Path(args.test))
         bar = ProgressBar(f"eval {Path(args.test).name}")
-        result = evaluate(doc, train, test, method=args.method, progress=bar.update if len(test) > 2000 else None)
+        overrides = {"nlos_classifier": args.nlos_classifier} if getattr(args, "nlos_classifier", None) else {}
+        result = evaluate(doc, train, test, method=args.method, settings=Settings(database_url="sqlite://", **overrides),
+                          progress=bar.update if len(test) > 2000 else None)
         bar.close()
     except LocusError as exc:
         print(f"locus eval: {exc.to_dict()['detail']}", file=sys.stderr)

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from app.config import NLOS_CLASSIFIERS
 from app.estimation.fusion import fuse_positions, isotropic_covariance
 from app.estimation.los_classifiers import DiagnosticsClassifier, NlosBiasModel, nlos_bias_correction
 from app.estimation.nlos import DEFAULT_POWER_THRESHOLD_DB, locate_uwb
@@ -63,7 +64,6 @@ METHODS = {
     "wifi_rp_knn": "WiFi reference-point classification by a weighted kNN vote",
     "wifi_gauss": "WiFi reference-point classification by per-AP Gaussians, maximum likelihood (seed 002)",
 }
-NLOS_CLASSIFIERS = ("rule", "diagnostics", "window_svm")
 RP_METHODS = {"wifi_dnn": "dnn", "wifi_rp_knn": "knn", "wifi_gauss": "gauss"}
 WIFI_ONLY = {"wifi", *RP_METHODS}
 UWB_ONLY = {"uwb", "filtered_lss", "lss", "llse", "wce", "faul", "knn_distance", "fpe"}

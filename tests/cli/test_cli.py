@@ -67,6 +67,20 @@ def test_eval_json_follows_the_contract(hall, capsys):
     assert set(wifi["by_method"]) == {"wifi"} and wifi["mde_m"] > summary["mde_m"]
 
 
+def test_eval_nlos_classifier_flag_uses_seed001s_window_svms(hall, capsys):
+    """The hall's scenario files carry seed 001's survey windows and test windows."""
+    args = ["eval", "--deployment", str(hall / "deployment.json"), "--train", str(hall / "train.jsonl"),
+            "--test", str(hall / "test.jsonl"), "--method", "filtered_lss", "--json"]
+    assert main([*args, "--nlos-classifier", "rule"]) == 0
+    rule = json.loads(capsys.readouterr().out)
+    assert main([*args, "--nlos-classifier", "window_svm"]) == 0
+    svm = json.loads(capsys.readouterr().out)
+    assert svm["n_fixed"] == rule["n_fixed"] > 0 and svm["mde_m"] != rule["mde_m"]
+    assert svm["mde_m"] < 0.2  # LOS hall: the SVMs keep Filtered_LSS near the rule's accuracy
+    with pytest.raises(SystemExit):
+        main([*args, "--nlos-classifier", "magic"])
+
+
 def test_eval_table_and_report(hall, tmp_path, capsys):
     report = tmp_path / "report"
     args = ["eval", "--deployment", str(hall / "deployment.json"), "--train", str(hall / "train.jsonl"),

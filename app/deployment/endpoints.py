@@ -12,6 +12,7 @@ from app.dependencies import ServicesDep, SessionDep
 from app.deployment import repository, service
 from app.deployment.schemas import COLLECTIONS, DeploymentDocument, EntityId, ImportResult, SiteSummary
 from app.errors import LocusError, NotFound
+from app.config import NLOS_CLASSIFIERS
 from app.locating.engine import METHODS
 
 router = APIRouter(prefix="/api/v1/sites", tags=["deployment"])
@@ -63,18 +64,25 @@ def delete_site(site_id: str, session: SessionDep, services: ServicesDep):
 class SiteSettingsIn(BaseModel):
     model_config = {"extra": "forbid"}
     method: str | None = Field(default=None, description="Estimation method for this site; null = LOCUS_METHOD.")
+    nlos_classifier: str | None = Field(
+        default=None, description="How this site's ranges are judged LOS/NLOS; null = LOCUS_NLOS_CLASSIFIER.")
+
+
+def _defaults(services) -> dict:
+    return {"method": services.settings.method, "nlos_classifier": services.settings.nlos_classifier}
 
 
 @router.get("/{site_id}/settings")
 def get_site_settings(site_id: str, session: SessionDep, services: ServicesDep) -> dict:
-    """Per-site settings the deployment file does not carry: the estimation method."""
-    return service.site_settings(session, site_id, default_method=services.settings.method)
+    """Per-site settings the deployment file does not carry: the estimation method and the
+    NLOS classifier."""
+    return service.site_settings(session, site_id, defaults=_defaults(services))
 
 
 @router.put("/{site_id}/settings")
 def put_site_settings(site_id: str, body: SiteSettingsIn, session: SessionDep, services: ServicesDep) -> dict:
-    result = service.put_site_settings(session, site_id, method=body.method, methods=METHODS,
-                                       default_method=services.settings.method)
+    result = service.put_site_settings(session, site_id, method=body.method, nlos_classifier=body.nlos_classifier,
+                                       methods=METHODS, classifiers=NLOS_CLASSIFIERS, defaults=_defaults(services))
     services.sites.invalidate(site_id)
     return result
 

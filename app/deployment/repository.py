@@ -197,13 +197,16 @@ def put_floorplan(session: Session, site_id: str, floor_id: str, content_type: s
         image.content_type, image.data = content_type, data
 
 
-def site_method(session: Session, site_id: str) -> str | None:
-    return session.scalar(select(SiteSettings.method).where(SiteSettings.site_id == site_id))
+def site_settings(session: Session, site_id: str) -> dict:
+    """The site's own settings: ``method`` and ``nlos_classifier`` (None = the server's)."""
+    row = session.execute(select(SiteSettings.method, SiteSettings.nlos_classifier)
+                          .where(SiteSettings.site_id == site_id)).first()
+    return {"method": row[0] if row else None, "nlos_classifier": row[1] if row else None}
 
 
-def put_site_method(session: Session, site_id: str, method: str | None) -> None:
+def put_site_settings(session: Session, site_id: str, *, method: str | None, nlos_classifier: str | None) -> None:
     row = session.get(SiteSettings, site_id)
     if row is None:
-        session.add(SiteSettings(site_id=site_id, method=method))
+        session.add(SiteSettings(site_id=site_id, method=method, nlos_classifier=nlos_classifier))
     else:
-        row.method = method
+        row.method, row.nlos_classifier = method, nlos_classifier

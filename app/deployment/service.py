@@ -170,18 +170,27 @@ def attach_floorplan(session: Session, site_id: str, floor_id: str, content_type
         repository.bump_version(session, site_id)
 
 
-def site_settings(session: Session, site_id: str, *, default_method: str) -> dict:
+def _settings_view(own: dict, defaults: dict) -> dict:
+    return {**own, **{f"effective_{name}": own[name] or defaults[name] for name in own}}
+
+
+def site_settings(session: Session, site_id: str, *, defaults: dict) -> dict:
+    """The site's settings (None = the server's) and what is in effect; ``defaults``: the
+    server's ``method`` and ``nlos_classifier``."""
     require_site(session, site_id)
-    method = repository.site_method(session, site_id)
-    return {"method": method, "effective_method": method or default_method}
+    return _settings_view(repository.site_settings(session, site_id), defaults)
 
 
-def put_site_settings(session: Session, site_id: str, *, method: str | None, methods: dict,
-                      default_method: str) -> dict:
-    """Set the site's estimation method (None: the server's LOCUS_METHOD)."""
+def put_site_settings(session: Session, site_id: str, *, method: str | None, nlos_classifier: str | None,
+                      methods: dict, classifiers: tuple[str, ...], defaults: dict) -> dict:
+    """Set the site's estimation method and NLOS classifier (None: the server's
+    LOCUS_METHOD / LOCUS_NLOS_CLASSIFIER)."""
     require_site(session, site_id)
     if method is not None and method not in methods:
         raise LocusError(f"unknown method {method!r}; expected one of {sorted(methods)}", field="method")
-    repository.put_site_method(session, site_id, method)
+    if nlos_classifier is not None and nlos_classifier not in classifiers:
+        raise LocusError(f"unknown NLOS classifier {nlos_classifier!r}; expected one of {list(classifiers)}",
+                         field="nlos_classifier")
+    repository.put_site_settings(session, site_id, method=method, nlos_classifier=nlos_classifier)
     repository.bump_version(session, site_id)
-    return {"method": method, "effective_method": method or default_method}
+    return _settings_view({"method": method, "nlos_classifier": nlos_classifier}, defaults)

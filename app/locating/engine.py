@@ -221,34 +221,41 @@ class _TagState:
 
 
 class Engine:
-    """The pipeline for every site; a site whose settings name a method of its own (``PUT
-    /api/v1/sites/{id}/settings``) is located by an engine with that method."""
+    """The pipeline for every site; a site whose settings name a method or NLOS classifier of
+    its own (``PUT /api/v1/sites/{id}/settings``) is located by an engine with those."""
 
     def __init__(self, site_models: Callable[[str], SiteModel | None], settings: EngineSettings | None = None):
         self._site_models = site_models
         self.settings = settings or EngineSettings()
-        self._engines: dict[str, MethodEngine] = {}
+        self._engines: dict[tuple[str, str], MethodEngine] = {}
 
-    def _engine(self, method: str) -> MethodEngine:
-        if method not in self._engines:
-            self._engines[method] = MethodEngine(self._site_models, replace(self.settings, method=method))
-        return self._engines[method]
+    def _engine(self, method: str, nlos_classifier: str | None = None) -> MethodEngine:
+        key = (method, nlos_classifier or self.settings.nlos_classifier)
+        if key not in self._engines:
+            self._engines[key] = MethodEngine(self._site_models,
+                                              replace(self.settings, method=key[0], nlos_classifier=key[1]))
+        return self._engines[key]
+
+    def _site_key(self, site_id: str) -> tuple[str, str]:
+        model = self._site_models(site_id)
+        own_method = model.method if model is not None else None
+        own_classifier = model.nlos_classifier if model is not None else None
+        return own_method or self.settings.method, own_classifier or self.settings.nlos_classifier
 
     def locate(self, reports: Sequence[Report]) -> LocateResult:
         """Fixes for ``reports`` (in time order), with zone events."""
-        by_method: dict[str, list[int]] = {}
-        methods: dict[str, str] = {}
+        by_method: dict[tuple[str, str], list[int]] = {}
+        keys: dict[str, tuple[str, str]] = {}
         for i, report in enumerate(reports):
-            if report.site_id not in methods:
-                model = self._site_models(report.site_id)
-                methods[report.site_id] = (model.method if model is not None and model.method else self.settings.method)
-            by_method.setdefault(methods[report.site_id], []).append(i)
+            if report.site_id not in keys:
+                keys[report.site_id] = self._site_key(report.site_id)
+            by_method.setdefault(keys[report.site_id], []).append(i)
         if len(by_method) == 1:
-            return self._engine(next(iter(by_method))).locate(reports)
+            return self._engine(*next(iter(by_method))).locate(reports)
         merged = LocateResult(reasons=[None] * len(reports))
         placed: list[tuple[int, Fix]] = []
-        for method, indices in by_method.items():
-            part = self._engine(method).locate([reports[i] for i in indices])
+        for key, indices in by_method.items():
+            part = self._engine(*key).locate([reports[i] for i in indices])
             placed += [(indices[k], fix) for k, fix in zip(part.report_indices, part.fixes)]
             merged.events += part.events
             for reason, count in part.unfixed.items():

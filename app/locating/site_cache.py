@@ -43,10 +43,10 @@ class SiteCache:
                 doc = deployment_repository.load_document(session, site)
                 wifi = survey_repository.wifi_fingerprints(session, site_id)
                 uwb = survey_repository.uwb_fingerprints(session, site_id)
-                method = deployment_repository.site_method(session, site_id)
+                own = deployment_repository.site_settings(session, site_id)
             model = SiteModel.build(
                 doc, version=version, wifi_fingerprints=wifi, uwb_fingerprints=uwb,
-                wifi_neighbors=self._wifi_neighbors, method=method,
+                wifi_neighbors=self._wifi_neighbors, method=own["method"], nlos_classifier=own["nlos_classifier"],
             )
             self._models[site_id] = (model, now)
             return model

@@ -77,8 +77,10 @@ class SiteModel:
     wifi: WifiKnn | None = None
     wifi_fingerprints: WifiFingerprints | None = None
     los_sets: dict[str, tuple[str, ...]] = field(default_factory=dict)
-    # The site's own estimation method (its settings), None = the server's LOCUS_METHOD.
+    # The site's own estimation method and NLOS classifier (its settings), None = the
+    # server's LOCUS_METHOD / LOCUS_NLOS_CLASSIFIER.
     method: str | None = None
+    nlos_classifier: str | None = None
     # Per floor, fitted from the UWB survey: FAUL (seed 000), and where survey points carry
     # coordinates the labelled-fingerprint baselines C-kNN (k = 3) and FPE (k = 1, seed 003).
     faul: dict[str, tuple[Faul, tuple[str, ...]]] = field(default_factory=dict)
@@ -103,6 +105,7 @@ class SiteModel:
         wifi_neighbors: int = 3,
         default_tag_height_m: float = 1.0,
         method: str | None = None,
+        nlos_classifier: str | None = None,
     ) -> SiteModel:
         """``wifi_fingerprints``: dicts with ``floor``, ``x_m``, ``y_m``, ``rss`` (bssid -> dBm)
         and optional ``rp_id``."""
@@ -134,6 +137,7 @@ class SiteModel:
             zone_names={z.id: z.name for z in doc.zones},
             los_sets={z.id: tuple(z.los_set) for z in doc.zones if z.los_set},
             method=method,
+            nlos_classifier=nlos_classifier,
         )
         # Survey models are fitted on first use by the engine (``fit_surveys``), not here:
         # ingestion validates against the deployment alone and must not wait for a WiFi

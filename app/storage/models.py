@@ -67,6 +67,7 @@ class SiteSettings(Base):
 
     site_id: Mapped[str] = mapped_column(String(64), _site_fk(), primary_key=True)
     method: Mapped[str | None] = mapped_column(String(32))
+    nlos_classifier: Mapped[str | None] = mapped_column(String(32))
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
 
 

@@ -160,7 +160,8 @@ def test_site_settings_choose_the_method_per_site(client, live_server, site_id):
     doc = square_room_deployment(site_id)
     assert put(client, doc).status_code == 200
     url = f"/api/v1/sites/{site_id}/settings"
-    assert client.get(url).json() == {"method": None, "effective_method": "auto"}
+    assert client.get(url).json() == {"method": None, "effective_method": "auto", "nlos_classifier": None,
+                                      "effective_nlos_classifier": "rule"}
     bad = client.put(url, json={"method": "telepathy"})
     assert bad.status_code == 422 and "telepathy" in bad.json()["detail"]
     assert client.put(url, json={"method": "lss"}).json()["effective_method"] == "lss"
@@ -169,3 +170,18 @@ def test_site_settings_choose_the_method_per_site(client, live_server, site_id):
     drain(live_server)
     assert client.get(f"/api/v1/tags/{tag}/position").json()["method"] == "lss"
     assert client.put(url, json={"method": None}).json()["effective_method"] == "auto"
+
+
+def test_site_settings_choose_the_nlos_classifier_per_site(client, site_id):
+    doc = square_room_deployment(site_id)
+    assert put(client, doc).status_code == 200
+    url = f"/api/v1/sites/{site_id}/settings"
+    bad = client.put(url, json={"nlos_classifier": "tea-leaves"})
+    assert bad.status_code == 422 and "nlos_classifier" in bad.json()["detail"] and "tea-leaves" in bad.json()["detail"]
+    assert client.get(url).json()["nlos_classifier"] is None  # nothing stored
+    body = client.put(url, json={"method": "filtered_lss", "nlos_classifier": "window_svm"}).json()
+    assert body == {"method": "filtered_lss", "effective_method": "filtered_lss", "nlos_classifier": "window_svm",
+                    "effective_nlos_classifier": "window_svm"}
+    assert client.get(url).json() == body
+    # A PUT replaces the settings: what it leaves out goes back to the server's.
+    assert client.put(url, json={"method": "lss"}).json()["effective_nlos_classifier"] == "rule"

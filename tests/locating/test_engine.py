@@ -129,3 +129,13 @@ def test_a_tracked_fix_never_claims_more_than_the_fix_it_was_given(doc):
     assert len(tracked) == len(single) == 40
     assert all(t.quality.get("tracked") for t in tracked[5:])
     assert tracked[-1].accuracy_m >= single[-1].accuracy_m > 0
+
+
+def test_each_site_is_located_with_its_own_nlos_classifier():
+    docs = [square_room_deployment(name) for name in ("plain", "svm")]
+    models = {d["site"]["id"]: SiteModel.build(DeploymentDocument.model_validate(d)) for d in docs}
+    models["svm"].nlos_classifier = "window_svm"
+    engine = Engine(models.get, EngineSettings(method="filtered_lss"))
+    result = engine.locate([uwb(docs[0], "a", 3, 3, 1.0), uwb(docs[1], "b", 3, 3, 1.0)])
+    assert [f.site_id for f in result.fixes] == ["plain", "svm"]
+    assert set(engine._engines) == {("filtered_lss", "rule"), ("filtered_lss", "window_svm")}

@@ -147,8 +147,9 @@ def test_window_svm_on_real_data_reports_accuracy(kolakowski, capsys):
     base = float(win["nlos"].mean())
     with capsys.disabled():
         print(f"\nseed-001 window SVM k=10 leave-links-out: {acc:.3f} (NLOS base rate {base:.3f})")
-    # No claim beyond better than chance: METHODS.md reports 68 %, below the base rate.
-    assert acc > 0.5
+    # METHODS.md reports 68 %, below the 75 % NLOS base rate; measured here 72 %. The margin
+    # catches a broken feature or a lost per-anchor model, not a claim that it beats the base.
+    assert acc >= 0.65
 
 
 # --------------------------------------------------------------------------------------

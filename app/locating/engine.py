@@ -619,12 +619,34 @@ class MethodEngine:
 
     def _survey_tau(self, model: SiteModel) -> dict:
         default = {"tau": DEFAULT_SELECTION_TAU, "source": "default"}
-        fitted = model.rp_model("dnn")
-        prints, wifi = model.located_uwb_survey, model.wifi_fingerprints
-        if fitted is None or not prints or wifi is None:
+        # (rp_model also holds the accuracy map the online rule uses; tau is chosen without it)
+        if model.rp_model("dnn") is None or not model.located_uwb_survey or model.wifi_fingerprints is None:
             return default
-        # (fitted also holds the accuracy map the online rule uses; tau is chosen without it)
+        wifi = model.wifi_fingerprints
         out_of_fold = model.extras["rp_dnn_out_of_fold"]
+        uwb_at = self._survey_uwb_by_point(model)
+        predicted = np.asarray(out_of_fold["predicted"], dtype=object)
+        accuracy = _leave_one_out_accuracy(predicted, predicted == model._rp_labels(wifi))
+        rows, los, e_uwb = [], [], []
+        for i, (x, y) in enumerate(wifi.positions_m):
+            paired = uwb_at.get((round(float(x), 2), round(float(y), 2)))
+            if paired is None or (paired[1] >= 3 and not np.isfinite(paired[0])):
+                continue
+            rows.append(i)
+            e_uwb.append(paired[0])
+            los.append(paired[1])
+        if len(rows) < MIN_TAU_PAIRS:
+            return default
+        rows = np.asarray(rows)
+        e_wifi = np.linalg.norm(out_of_fold["position_m"][rows] - wifi.positions_m[rows], axis=1)
+        tau, report = choose_tau(accuracy[rows], np.array(los), e_wifi, np.array(e_uwb))
+        return {"tau": tau, "source": "survey", "pairs": int(rows.size), "mean_error_m": report["mean_error_m"],
+                "wifi_fraction": report["wifi_fraction"], "curve": report["curve"]}
+
+    def _survey_uwb_by_point(self, model: SiteModel) -> dict[tuple[float, float], tuple[float, int]]:
+        """Filtered_LSS on the located UWB survey reports: per surveyed point (x, y to the
+        centimetre) the mean horizontal error and the median LOS count."""
+        prints = model.located_uwb_survey
         reports = [UwbReport(model.site_id, "survey", 0.0, tuple(
             RangeReading(r["anchor_id"], r["distance_m"], r.get("rx_power_dbm"), r.get("fp_power_dbm"),
                          tuple(r["samples_m"]) if r.get("samples_m") else None) for r in p["ranges"]))
@@ -641,38 +663,13 @@ class MethodEngine:
             rows = np.asarray(rows)
             error_m[rows] = np.linalg.norm(screened.solution.position_m[:, :2] - truth[rows], axis=1)
             los_count[rows] = (screened.used_mask & ~screened.nlos_mask).sum(axis=1)
-        # Per reference point (matched by position to the centimetre): the UWB survey's mean
-        # error and median LOS count.
-        uwb_at: dict[tuple, tuple[float, int]] = {}
-        keys = [(round(x, 2), round(y, 2)) for x, y in truth]
+        keys = [(round(float(x), 2), round(float(y), 2)) for x, y in truth]
+        out: dict[tuple[float, float], tuple[float, int]] = {}
         for key in dict.fromkeys(keys):
             at = np.array([k == key for k in keys])
-            uwb_at[key] = (float(np.nanmean(error_m[at])) if np.isfinite(error_m[at]).any() else np.nan,
-                           int(np.median(los_count[at])))
-        # Each scan's predicted-RP accuracy without the scan itself (seed 001 eq. 1 "by
-        # predicted", leave-one-out): with a few scans per RP, the accuracy counted with the
-        # scan would reward exactly the scans it was right on, and tau would trust WiFi too much.
-        predicted = np.asarray(out_of_fold["predicted"], dtype=object)
-        correct = predicted == model._rp_labels(wifi)
-        per_rp: dict = {}
-        for rp, ok in zip(predicted.tolist(), correct.tolist()):
-            n_rp, right = per_rp.get(rp, (0, 0))
-            per_rp[rp] = (n_rp + 1, right + int(ok))
-        acc, los, e_wifi, e_uwb = [], [], [], []
-        for i, (x, y) in enumerate(wifi.positions_m):
-            paired = uwb_at.get((round(float(x), 2), round(float(y), 2)))
-            if paired is None or (paired[1] >= 3 and not np.isfinite(paired[0])):
-                continue
-            n_rp, right = per_rp[predicted[i]]
-            acc.append((right - int(correct[i])) / (n_rp - 1) if n_rp > 1 else np.nan)
-            los.append(paired[1])
-            e_wifi.append(float(np.linalg.norm(out_of_fold["position_m"][i] - wifi.positions_m[i])))
-            e_uwb.append(paired[0])
-        if len(acc) < MIN_TAU_PAIRS:
-            return default
-        tau, report = choose_tau(np.array(acc, dtype=float), np.array(los), np.array(e_wifi), np.array(e_uwb))
-        return {"tau": tau, "source": "survey", "pairs": len(acc), "mean_error_m": report["mean_error_m"],
-                "wifi_fraction": report["wifi_fraction"], "curve": report["curve"]}
+            finite = np.isfinite(error_m[at])
+            out[key] = (float(error_m[at][finite].mean()) if finite.any() else np.nan, int(np.median(los_count[at])))
+        return out
 
     # Tracking ---------------------------------------------------------------------------
 
@@ -798,6 +795,23 @@ def _quality(estimate: _Estimate) -> dict:
     if estimate.P is not None and np.isfinite(estimate.P).all():
         quality["covariance_m2"] = [[round(float(v), 8) for v in row] for row in estimate.P]
     return quality
+
+
+def _leave_one_out_accuracy(predicted: np.ndarray, correct: np.ndarray) -> np.ndarray:
+    """Each scan's predicted-RP accuracy (seed 001 eq. 1 "by predicted") counted without the
+    scan itself, NaN where no other scan was predicted as that RP: with a few scans per RP the
+    accuracy counted with the scan rewards exactly the scans it was right on, and a tau chosen
+    on it would trust WiFi too much."""
+    totals: dict = {}
+    for rp, ok in zip(predicted.tolist(), correct.tolist()):
+        n, right = totals.get(rp, (0, 0))
+        totals[rp] = (n + 1, right + int(ok))
+    out = np.full(predicted.size, np.nan)
+    for i, (rp, ok) in enumerate(zip(predicted.tolist(), correct.tolist())):
+        n, right = totals[rp]
+        if n > 1:
+            out[i] = (right - int(ok)) / (n - 1)
+    return out
 
 
 def _finite(value) -> float | None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from app.deployment.schemas import DeploymentDocument
@@ -139,3 +140,12 @@ def test_each_site_is_located_with_its_own_nlos_classifier():
     result = engine.locate([uwb(docs[0], "a", 3, 3, 1.0), uwb(docs[1], "b", 3, 3, 1.0)])
     assert [f.site_id for f in result.fixes] == ["plain", "svm"]
     assert set(engine._engines) == {("filtered_lss", "rule"), ("filtered_lss", "window_svm")}
+
+
+def test_tau_counts_each_scans_rp_accuracy_without_the_scan():
+    from app.locating.engine import _leave_one_out_accuracy
+
+    predicted = np.array(["a", "a", "a", "b"], dtype=object)
+    accuracy = _leave_one_out_accuracy(predicted, np.array([True, True, False, True]))
+    np.testing.assert_array_equal(accuracy[:3], [0.5, 0.5, 1.0])
+    assert np.isnan(accuracy[3])  # no other scan was predicted as "b"

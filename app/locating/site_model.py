@@ -155,9 +155,9 @@ class SiteModel:
             self.fit_wifi(wifi_fingerprints, n_neighbors=wifi_neighbors)
         if uwb_fingerprints:
             self.fit_uwb(uwb_fingerprints, tag_height_m=tag_height_m)
-            self.fit_window_svm(uwb_fingerprints, tag_height_m=tag_height_m)
             self.located_uwb_survey = [f for f in uwb_fingerprints
                                        if f.get("ranges") and f.get("x_m") is not None and f.get("y_m") is not None]
+            self.fit_window_svm(self.located_uwb_survey, tag_height_m=tag_height_m)
         self._pending = None
 
     def survey_windows(self, fingerprints: list[dict], *, tag_height_m: float = 1.0):

@@ -448,6 +448,19 @@ def _wifi_survey(d: dict, *, rng, scans_per_rp: int, wifi_channel: WifiChannel, 
     return lines
 
 
+def _range_entry(anchor_id: str, samples_m: np.ndarray, rx_dbm: np.ndarray, fp_dbm: np.ndarray, *,
+                 with_samples: bool) -> dict:
+    """One CONTRACT §3 range of ``samples_m`` (some finite): their mean as the distance, the
+    finite samples when asked, the mean powers."""
+    finite = samples_m[np.isfinite(samples_m)]
+    entry = {"anchor_id": anchor_id, "distance_m": _r(finite.mean(), 4)}
+    if with_samples:
+        entry["samples_m"] = [_r(v, 4) for v in finite]
+    entry["rx_power_dbm"] = _r(np.nanmean(rx_dbm), 2)
+    entry["fp_power_dbm"] = _r(np.nanmean(fp_dbm), 2)
+    return entry
+
+
 def _uwb_window_survey(d: dict, *, rng, channel: UwbChannel, windows_per_rp: int, samples_per_range: int,
                        t0_s: float, dt_s: float, tag_id: str) -> list[dict]:
     """Seed 001's UWB offline phase: at each reference point, ``windows_per_rp``
@@ -477,10 +490,9 @@ def _uwb_window_survey(d: dict, *, rng, channel: UwbChannel, windows_per_rp: int
                     ok = np.isfinite(col)
                     if ok.sum() < 2:
                         continue
-                    ranges.append({"anchor_id": a["id"], "distance_m": _r(col[ok].mean(), 4),
-                                   "samples_m": [_r(v, 4) for v in col[ok]],
-                                   "rx_power_dbm": _r(np.nanmean(obs.rx_power_dbm[w * k:(w + 1) * k, j]), 2),
-                                   "fp_power_dbm": _r(np.nanmean(obs.fp_power_dbm[w * k:(w + 1) * k, j]), 2)})
+                    rows = slice(w * k, (w + 1) * k)
+                    ranges.append(_range_entry(a["id"], col, obs.rx_power_dbm[rows, j], obs.fp_power_dbm[rows, j],
+                                               with_samples=True))
                 if len(ranges) >= 3:
                     lines.append({"kind": "uwb_fingerprint", "tag_id": tag_id, "site_id": site.site_id,
                                   "timestamp": _r(t, 3), "ranges": ranges, "zone": zone_ids[i], "floor": floor,
@@ -730,12 +742,8 @@ def test_lines(
                     okc = np.isfinite(col)
                     if not okc.any():
                         continue
-                    entry = {"anchor_id": a["id"], "distance_m": _r(col[okc].mean(), 4)}
-                    if samples_per_range > 1:
-                        entry["samples_m"] = [_r(v, 4) for v in col[okc]]
-                    entry["rx_power_dbm"] = _r(np.nanmean(obs.rx_power_dbm[:, j]), 2)
-                    entry["fp_power_dbm"] = _r(np.nanmean(obs.fp_power_dbm[:, j]), 2)
-                    ranges.append(entry)
+                    ranges.append(_range_entry(a["id"], col, obs.rx_power_dbm[:, j], obs.fp_power_dbm[:, j],
+                                               with_samples=samples_per_range > 1))
                 has_data = bool(ranges)
                 line["ranges"] = ranges
             if has_data:

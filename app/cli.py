@@ -44,9 +44,13 @@ def cmd_serve(args: argparse.Namespace) -> int:
     print(f"Locus on http://{settings.host}:{settings.port}/  (database: {_safe_url(settings.database_url)})", flush=True)
     uvicorn.run(
         "app.main:create_app", factory=True, host=settings.host, port=settings.port,
-        workers=settings.workers, log_level=settings.log_level, ws="websockets-sansio",
+        workers=settings.workers, log_level=settings.log_level, ws="websockets-sansio", ws_max_size=WS_MAX_BYTES,
     )
     return 0
+
+
+# Clients send the websocket little (an auth message, pings): a megabyte frame is an attack.
+WS_MAX_BYTES = 64 * 1024
 
 
 def _safe_url(url: str) -> str:
@@ -95,13 +99,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     if args.database_url is None and not os.environ.get("LOCUS_DATABASE_URL"):
         args.database_url = f"sqlite:///{Path.cwd() / 'locus-demo.db'}"
-    settings = _settings(args)
+    # The demo is for trying Locus on one's own machine: open, and it says so at start.
+    settings = _settings(args).model_copy(update={"auth": "off"})
     doc = demo_deployment()
     # The flat surveyed as seed 000 describes (FAUL distance vectors) and a WiFi radio map.
     _seed(settings, doc, demo_survey_lines(np.random.default_rng(7)))
     url = f"http://{settings.host}:{settings.port}"
     server = uvicorn.Server(uvicorn.Config(create_app(settings), host=settings.host, port=settings.port,
-                                           log_level="warning", ws="websockets-sansio"))
+                                           log_level="warning", ws="websockets-sansio", ws_max_size=WS_MAX_BYTES))
     stop = threading.Event()
 
     def simulate() -> None:
@@ -141,33 +146,59 @@ def _database(args: argparse.Namespace):
     return db
 
 
-def cmd_deploy_import(args: argparse.Namespace) -> int:
-    import mimetypes
+def floorplan_files(path: Path, doc, settings) -> dict[str, tuple[str, bytes]]:
+    """The floorplan images a deployment file names, read from beside it: floor id -> (media
+    type, bytes). A name that leads out of the file's folder (``..``, an absolute path, a
+    symbolic link pointing elsewhere) is refused; so is anything but a PNG, JPEG or WebP."""
+    from app.deployment.floorplans import check_image
+    from app.errors import LocusError
 
+    folder = path.resolve().parent
+    images = {}
+    for i, floor in enumerate(doc.floors):
+        image = floor.floorplan.image if floor.floorplan else None
+        if not image:
+            continue
+        field = f"floors[{i}].floorplan.image"
+        target = (folder / image).resolve()
+        if not target.is_relative_to(folder):
+            raise LocusError(f"{image!r} lies outside the deployment file's folder {folder}", field=field)
+        if not target.is_file():
+            continue  # a name only: the image can be uploaded later (PUT .../floorplan)
+        data = target.read_bytes()
+        images[floor.id] = (check_image(data, declared=None, max_bytes=settings.max_floorplan_bytes,
+                                        max_pixels=settings.max_floorplan_pixels, field=field), data)
+    return images
+
+
+def cmd_deploy_import(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from app.deployment import repository
     from app.deployment.schemas import DeploymentDocument
     from app.deployment.service import import_document
+    from app.deployment.validation import DeploymentLimits
     from app.errors import LocusError, validation_errors
 
     path = Path(args.file)
+    settings = _settings(args)
     try:
         doc = DeploymentDocument.model_validate_json(path.read_bytes())
+        images = floorplan_files(path, doc, settings)
     except ValidationError as exc:
         for error in validation_errors(exc.errors()):
+            print(f"{path}: {error['field']}: {error['message']}", file=sys.stderr)
+        return 2
+    except LocusError as exc:
+        for error in exc.errors or [{"field": exc.field or "", "message": exc.message}]:
             print(f"{path}: {error['field']}: {error['message']}", file=sys.stderr)
         return 2
     db = _database(args)
     try:
         with db.unit_of_work() as session:
-            result = import_document(session, doc)
-            for floor in doc.floors:
-                image = floor.floorplan.image if floor.floorplan else None
-                if image and (path.parent / image).is_file():
-                    content_type = mimetypes.guess_type(image)[0] or "application/octet-stream"
-                    repository.put_floorplan(session, doc.site.id, floor.id, content_type,
-                                             (path.parent / image).read_bytes())
+            result = import_document(session, doc, limits=DeploymentLimits.from_settings(settings))
+            for floor_id, (media, data) in images.items():
+                repository.put_floorplan(session, doc.site.id, floor_id, media, data)
     except LocusError as exc:
         for error in exc.errors or [{"field": exc.field or "", "message": exc.message}]:
             print(f"{path}: {error['field']}: {error['message']}", file=sys.stderr)
@@ -214,6 +245,73 @@ def cmd_fingerprints_import(args: argparse.Namespace) -> int:
         print(exc.to_dict()["detail"], file=sys.stderr)
         return 2
     print(summary.model_dump_json())
+    return 0
+
+
+def cmd_auth_create_key(args: argparse.Namespace) -> int:
+    """Print the new key's secret alone on stdout, once (only its hash is stored)."""
+    from pydantic import TypeAdapter, ValidationError
+
+    from app.auth import service
+    from app.auth.schemas import KeyCreate
+    from app.errors import LocusError, validation_errors
+
+    try:
+        request = TypeAdapter(KeyCreate).validate_python({"name": args.name, "scope": args.scope, "site_id": args.site})
+    except ValidationError as exc:
+        for error in validation_errors(exc.errors()):
+            print(f"locus auth create-key: {error['field']}: {error['message']}", file=sys.stderr)
+        return 2
+    db = _database(args)
+    try:
+        with db.unit_of_work() as session:
+            created = service.create_key(session, name=request.name, scope=request.scope, site_id=request.site_id)
+    except LocusError as exc:
+        print(f"locus auth create-key: {exc.message}", file=sys.stderr)
+        return 2
+    finally:
+        db.dispose()
+    print(created.secret)
+    return 0
+
+
+def cmd_auth_list(args: argparse.Namespace) -> int:
+    from app.auth import service
+
+    db = _database(args)
+    with db.unit_of_work() as session:
+        keys = service.list_keys(session)
+    db.dispose()
+    if args.json:
+        print(json.dumps([k.model_dump(mode="json") for k in keys], indent=2))
+        return 0
+    def when(moment) -> str:
+        return moment.strftime("%Y-%m-%d %H:%M") if moment else "-"
+
+    rows = [("NAME", "SCOPE", "SITE", "PREFIX", "CREATED", "LAST USED", "REVOKED")]
+    for k in keys:
+        rows.append((k.name, k.scope, k.site_id or "*", k.prefix + "...", when(k.created_at), when(k.last_used_at),
+                     when(k.revoked_at)))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    for row in rows:
+        print("  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip())
+    return 0
+
+
+def cmd_auth_revoke(args: argparse.Namespace) -> int:
+    from app.auth import service
+    from app.errors import LocusError
+
+    db = _database(args)
+    try:
+        with db.unit_of_work() as session:
+            service.revoke_key(session, args.name)
+    except LocusError as exc:
+        print(f"locus auth revoke: {exc.message}", file=sys.stderr)
+        return 2
+    finally:
+        db.dispose()
+    print(f"revoked {args.name} (other running workers stop accepting it within LOCUS_KEY_CACHE_S)", file=sys.stderr)
     return 0
 
 
@@ -289,6 +387,22 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("-o", "--output", default=None)
     exp.add_argument("--database-url", default=None)
     exp.set_defaults(func=cmd_deploy_export)
+
+    auth = sub.add_parser("auth", help="API keys (CONTRACT §7)").add_subparsers(dest="action", required=True)
+    create = auth.add_parser("create-key", help="make a key and print its secret (once)")
+    create.add_argument("--name", required=True)
+    create.add_argument("--scope", required=True, choices=("ingest", "read", "admin"))
+    create.add_argument("--site", default=None, help="the one site the key works on (default: every site)")
+    create.add_argument("--database-url", default=None)
+    create.set_defaults(func=cmd_auth_create_key)
+    listing = auth.add_parser("list", help="every key (never the secrets)")
+    listing.add_argument("--json", action="store_true")
+    listing.add_argument("--database-url", default=None)
+    listing.set_defaults(func=cmd_auth_list)
+    revoke = auth.add_parser("revoke", help="revoke a key by name")
+    revoke.add_argument("name")
+    revoke.add_argument("--database-url", default=None)
+    revoke.set_defaults(func=cmd_auth_revoke)
 
     fp = sub.add_parser("fingerprints", help="survey data").add_subparsers(dest="action", required=True)
     fpi = fp.add_parser("import", help="wifi_fingerprint / uwb_fingerprint lines from a JSONL file")

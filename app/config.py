@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -70,6 +71,67 @@ class Settings(BaseSettings):
         default=1.0, ge=0.0, description="How often a worker re-reads a site's version to notice others' edits."
     )
     log_level: str = Field(default="info", description="uvicorn and Locus log level.")
+
+    # Who may do what (CONTRACT §7) --------------------------------------------------------
+    auth: Literal["on", "off"] = Field(
+        default="on",
+        description="on: every request needs an API key (`locus auth create-key`); off: everything is open "
+                    "(said loudly at start; `locus demo` runs so).",
+    )
+    allowed_origins: str | None = Field(
+        default=None,
+        description="Comma-separated browser origins allowed to open the websocket and call the API "
+                    "(`https://ops.example.com`); unset = the server's own origin only; `*` = any.",
+    )
+    key_cache_s: float = Field(
+        default=10.0, ge=0.0, description="How long a worker trusts a key it has looked up; a revoked key stops "
+                                          "working in other workers within this time (at once in the one that revoked it).",
+    )
+
+    # Limits (413 past them) ---------------------------------------------------------------
+    max_body_bytes: int = Field(
+        default=8 * 1024 * 1024, ge=1024,
+        description="Largest JSON body (measurements, deployment documents, items), refused before it is read.",
+    )
+    max_upload_bytes: int = Field(
+        default=64 * 1024 * 1024, ge=1024, description="Largest survey upload (fingerprint lines, JSON or JSON Lines).",
+    )
+    max_floorplan_bytes: int = Field(default=20 * 1024 * 1024, ge=1024, description="Largest floorplan image file.")
+    max_floorplan_pixels: int = Field(
+        default=64_000_000, ge=1, description="Largest floorplan image, width x height once decoded.",
+    )
+    max_aps_per_scan: int = Field(default=1000, ge=1, description="Most APs one WiFi scan may name (known or not).")
+    max_new_tags_per_request: int = Field(
+        default=200, ge=1, description="Most tags one ingestion request may register.",
+    )
+    max_walls: int = Field(default=5000, ge=0, description="Most walls in one deployment (all floors).")
+    max_zones: int = Field(default=1000, ge=0, description="Most zones in one deployment.")
+    max_items_per_collection: int = Field(
+        default=10_000, ge=1, description="Most floors, anchors, WiFi APs, reference points or tags in one deployment.",
+    )
+
+    # Failures answered, not hidden (CONTRACT §9) -------------------------------------------
+    db_connect_timeout_s: float = Field(default=3.0, gt=0.0, description="Give up connecting to the database after this long.")
+    db_statement_timeout_s: float = Field(
+        default=10.0, gt=0.0,
+        description="Longest a request's database work may take; past it the request gets a 503 (the server also "
+                    "cuts the connection, so a frozen database cannot hold a thread).",
+    )
+    db_retry_after_s: int = Field(default=5, ge=1, description="Retry-After of a 503 while the database is unreachable.")
+    ready_max_lag_s: float = Field(
+        default=30.0, gt=0.0, description="/api/v1/ready answers 503 when the locator is further behind than this.",
+    )
+    recovery_sweep_s: float = Field(
+        default=60.0, gt=0.0,
+        description="How often stored reports that never got located (a crash, an outage) are looked for and located.",
+    )
+
+
+    def origins(self) -> tuple[str, ...] | None:
+        """The allowed browser origins; None = the server's own origin only."""
+        if not self.allowed_origins:
+            return None
+        return tuple(o.strip().rstrip("/") for o in self.allowed_origins.split(",") if o.strip())
 
 
 @lru_cache

@@ -7,6 +7,7 @@ from collections.abc import Sequence
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 
 class LocusError(Exception):
@@ -19,11 +20,13 @@ class LocusError(Exception):
         status: int = 422,
         field: str | None = None,
         errors: list[dict] | None = None,
+        headers: dict[str, str] | None = None,
     ):
         super().__init__(message)
         self.message = message
         self.status = status
         self.field = field
+        self.headers = headers
         self.errors = errors if errors is not None else (
             [{"field": field, "message": message}] if field else []
         )
@@ -32,6 +35,9 @@ class LocusError(Exception):
     def from_errors(cls, errors: list[dict], *, status: int = 422) -> LocusError:
         """One error for several problems, each ``{"field": ..., "message": ...}``."""
         return cls(join_errors(errors), status=status, errors=errors)
+
+    def response(self) -> JSONResponse:
+        return JSONResponse(status_code=self.status, content=self.to_dict(), headers=self.headers)
 
     def to_dict(self) -> dict:
         detail = f"{self.field}: {self.message}" if self.field else self.message
@@ -46,6 +52,11 @@ class NotFound(LocusError):
 class Conflict(LocusError):
     def __init__(self, message: str, *, field: str | None = None):
         super().__init__(message, status=409, field=field)
+
+
+class TooLarge(LocusError):
+    def __init__(self, message: str, *, field: str | None = None):
+        super().__init__(message, status=413, field=field)
 
 
 def format_loc(loc: Sequence[str | int]) -> str:
@@ -87,10 +98,20 @@ def unprocessable(errors: list[dict]) -> JSONResponse:
 
 
 def install_error_handlers(app: FastAPI) -> None:
+    """LocusError renders itself; request validation is a 422 naming the fields; a stray
+    HTTPException (FastAPI's own, such as 405) keeps the error shape. Anything else is caught
+    by :class:`app.middleware.RequestContext` as a JSON 500 with a request id."""
+
     @app.exception_handler(LocusError)
     async def _locus_error(_: Request, exc: LocusError) -> JSONResponse:
-        return JSONResponse(status_code=exc.status, content=exc.to_dict())
+        return exc.response()
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
         return unprocessable(validation_errors(exc.errors()))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(_: Request, exc: StarletteHTTPException) -> JSONResponse:
+        detail = exc.detail if isinstance(exc.detail, str) else "request refused"
+        return JSONResponse(status_code=exc.status_code, content={"detail": detail, "errors": []},
+                            headers=getattr(exc, "headers", None))

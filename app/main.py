@@ -7,14 +7,18 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 
 from fastapi import FastAPI
-from fastapi.responses import FileResponse
+from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, Field
 
 from app import __version__
+from app.auth.endpoints import router as keys_router
 from app.config import Settings, get_settings
 from app.deployment.endpoints import router as deployment_router
 from app.errors import install_error_handlers
 from app.ingestion.endpoints import router as ingestion_router
+from app.middleware import RequestContext, install_log_filters
+from app.openapi import errors_for, install_openapi
 from app.positions.endpoints import router as positions_router
 from app.services import Services
 from app.streaming.endpoints import router as stream_router
@@ -24,15 +28,42 @@ STATIC_DIR = Path(__file__).resolve().parents[1] / "static"
 log = logging.getLogger("locus")
 
 
+class Health(BaseModel):
+    status: str = Field(description="`ok` while the process serves (liveness; see /api/v1/ready for readiness).")
+    version: str
+    auth: str = Field(description="`on`, or `off` when LOCUS_AUTH=off opens everything.")
+    database: str
+    reports_located: int
+    fixes: int
+    stream_clients: int
+
+
+class Ready(BaseModel):
+    status: str = Field(description="`ready`, or `unavailable` with the reasons.")
+    reasons: list[str] = Field(default_factory=list)
+
+
+def body_limit_for(settings: Settings):
+    def limit(method: str, path: str) -> int:
+        if path.endswith("/fingerprints"):
+            return settings.max_upload_bytes
+        if path.endswith("/floorplan"):
+            return settings.max_floorplan_bytes
+        return settings.max_body_bytes
+
+    return limit
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
+    install_log_filters()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         services = Services.create(settings)
         app.state.services = services
         await services.start()
-        log.info("locus serving on %s", settings.database_url.split("@")[-1])
+        log.info("locus serving on %s", services.db.safe_url)
         try:
             yield
         finally:
@@ -42,24 +73,37 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         title="Locus",
         version=__version__,
         summary="Indoor location server: UWB trilateration with NLOS screening, FAUL, WiFi fingerprinting.",
+        description="Every route but health, readiness and the dashboard needs an API key as "
+                    "`Authorization: Bearer <key>` (scopes: ingest < read < admin), unless the server runs with "
+                    "LOCUS_AUTH=off. Errors have one shape, `ErrorBody`.",
         lifespan=lifespan,
     )
     install_error_handlers(app)
+    install_openapi(app)
+    app.add_middleware(RequestContext, body_limit=body_limit_for(settings))
     # The deployment router ends in catch-all /sites/{site_id}/{collection} routes: it goes last.
-    for router in (ingestion_router, positions_router, survey_router, stream_router, deployment_router):
+    for router in (ingestion_router, positions_router, survey_router, stream_router, keys_router, deployment_router):
         app.include_router(router)
 
-    @app.get("/api/v1/health", tags=["health"])
-    async def health() -> dict:
+    @app.get("/api/v1/health", tags=["health"], response_model=Health)
+    async def health() -> Health:
+        """Liveness: 200 while the process serves, whatever the database is doing."""
         services: Services = app.state.services
-        return {
-            "status": "ok",
-            "version": __version__,
-            "database": services.db.dialect,
-            "reports_located": services.locator.reports_total,
-            "fixes": services.locator.fixes_total,
-            "stream_clients": len(services.hub.subscriptions),
-        }
+        return Health(status="ok", version=__version__, auth=settings.auth, database=services.db.dialect,
+                      reports_located=services.locator.reports_total, fixes=services.locator.fixes_total,
+                      stream_clients=len(services.hub.subscriptions))
+
+    @app.get("/api/v1/ready", tags=["health"], response_model=Ready, responses={
+        503: {"model": Ready, "description": "Not ready; `reasons` says why.",
+              "headers": errors_for(503)[503]["headers"]}})
+    async def ready():
+        """Readiness: 200 only while the database (and the broker, where configured) answers and
+        the locator keeps up; 503 with the reasons otherwise."""
+        reasons = await app.state.services.readiness()
+        if reasons:
+            return JSONResponse(status_code=503, content=Ready(status="unavailable", reasons=reasons).model_dump(),
+                                headers={"Retry-After": str(settings.db_retry_after_s)})
+        return Ready(status="ready")
 
     if STATIC_DIR.is_dir():
         app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")

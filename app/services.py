@@ -1,23 +1,31 @@
-"""The process-wide parts wired together: database, caches, engine, locator, stream."""
+"""The process-wide parts wired together: database, keys, caches, engine, locator, stream."""
 
 from __future__ import annotations
 
+import asyncio
+import logging
 from dataclasses import dataclass
 
+from app.auth import repository as keys_repository
+from app.auth.service import KeyStore
 from app.config import Settings
-from app.locating.engine import Engine, EngineSettings, LocateResult
+from app.locating.engine import Engine, EngineSettings
 from app.locating.locator import Locator
 from app.locating.site_cache import SiteCache
-from app.positions import repository as positions_repository
-from app.storage.db import Database, migrate_to_head
+from app.positions.store import DatabaseReportStore
+from app.storage.db import Database, DatabaseUnavailable, migrate_to_head
 from app.streaming.bus import LocalBus, RedisBus
 from app.streaming.hub import Hub
+
+log = logging.getLogger("locus")
+READY_CHECK_TIMEOUT_S = 3.0
 
 
 @dataclass
 class Services:
     settings: Settings
     db: Database
+    keys: KeyStore
     sites: SiteCache
     hub: Hub
     bus: LocalBus | RedisBus
@@ -25,7 +33,8 @@ class Services:
 
     @classmethod
     def create(cls, settings: Settings) -> Services:
-        db = Database(settings.database_url)
+        db = Database(settings.database_url, connect_timeout_s=settings.db_connect_timeout_s,
+                      statement_timeout_s=settings.db_statement_timeout_s, retry_after_s=settings.db_retry_after_s)
         migrate_to_head(db.engine)
         sites = SiteCache(db, wifi_neighbors=settings.wifi_neighbors, recheck_s=settings.site_cache_recheck_s)
         hub = Hub(
@@ -34,24 +43,59 @@ class Services:
             max_pending_fixes=settings.stream_max_pending_fixes,
         )
         bus = RedisBus(hub, settings.redis_url) if settings.redis_url else LocalBus(hub)
-
-        def store(result: LocateResult) -> None:
-            with db.unit_of_work() as session:
-                positions_repository.insert_fixes(session, result.fixes)
-
         locator = Locator(
             Engine(sites.get, EngineSettings.from_settings(settings, method=settings.method)),
-            store=store,
+            reports=DatabaseReportStore(db, sites.get),
             publish=bus.publish,
             batch_max=settings.locate_batch_max,
+            sweep_s=settings.recovery_sweep_s,
+            unavailable=(DatabaseUnavailable,),
         )
-        return cls(settings=settings, db=db, sites=sites, hub=hub, bus=bus, locator=locator)
+        return cls(settings=settings, db=db, keys=KeyStore(db, cache_s=settings.key_cache_s), sites=sites, hub=hub,
+                   bus=bus, locator=locator)
+
+    def announce_access(self) -> None:
+        """Say at start who can get in: loudly when nobody needs a key, helpfully when no key exists."""
+        if self.settings.auth == "off":
+            log.warning("LOCUS_AUTH=off: NO AUTHENTICATION. Anyone who reaches this port can read, post, edit and "
+                        "delete everything. Use it on a trusted network only.")
+            return
+        with self.db.unit_of_work() as session:
+            active = keys_repository.count_active(session)
+        if active == 0:
+            log.warning("no API keys exist yet, so every request will get a 401: create one with "
+                        "`locus auth create-key --name admin --scope admin`")
 
     async def start(self) -> None:
+        self.announce_access()
         await self.bus.start()
         self.locator.start()
 
     async def stop(self) -> None:
         await self.locator.stop()
         await self.bus.close()
+        self.keys.close()
         self.db.dispose()
+
+    async def readiness(self) -> list[str]:
+        """Why this process should not get traffic now (empty: ready). CONTRACT §9."""
+        reasons: list[str] = []
+        try:
+            await asyncio.wait_for(asyncio.to_thread(self.db.check), timeout=READY_CHECK_TIMEOUT_S)
+        except DatabaseUnavailable as error:
+            reasons.append(f"database: {error.reason}")
+        except asyncio.TimeoutError:
+            reasons.append(f"database: no answer within {READY_CHECK_TIMEOUT_S:g} s")
+        except Exception as error:  # an unexpected failure of the check is a reason too
+            reasons.append(f"database: {type(error).__name__}: {error}")
+        broker = await self.bus.problem()
+        if broker:
+            reasons.append(f"broker: {broker}")
+        locator = self.locator
+        if locator.stalled_since is not None:
+            reasons.append("locator: waiting for the database to store fixes")
+        elif locator.recovering:
+            reasons.append("locator: locating reports stored before the start that have no fix yet")
+        elif locator.lag_s > self.settings.ready_max_lag_s:
+            reasons.append(f"locator: {locator.lag_s:.0f} s behind (LOCUS_READY_MAX_LAG_S={self.settings.ready_max_lag_s:g})")
+        return reasons

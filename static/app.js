@@ -109,15 +109,66 @@ function el(tag, props = {}, ...children) {
   return node;
 }
 
-async function getJSON(url) {
-  const response = await fetch(url, { headers: { Accept: "application/json" }, cache: "no-store" });
+// ---------------------------------------------------------------- API key (servers with LOCUS_AUTH on)
+
+const KEY_STORAGE = "locus.key";
+let apiKey = sessionStorage.getItem(KEY_STORAGE);
+
+function authHeaders() {
+  return apiKey ? { Authorization: `Bearer ${apiKey}` } : {};
+}
+
+async function apiFetch(url) {
+  const response = await fetch(url, { headers: { Accept: "application/json", ...authHeaders() }, cache: "no-store" });
   if (!response.ok) {
-    const error = new Error(`${response.status} ${response.statusText} for ${url}`);
+    let detail = "";
+    try { detail = (await response.json()).detail ?? ""; } catch { /* not JSON */ }
+    const error = new Error(`${response.status} ${response.statusText} for ${url}${detail ? `: ${detail}` : ""}`);
     error.status = response.status;
     throw error;
   }
-  return response.json();
+  return response;
 }
+
+async function getJSON(url) {
+  return (await apiFetch(url)).json();
+}
+
+/** An image the server guards with the key: fetched with it, shown from a blob URL. */
+async function imageObjectUrl(url) {
+  return URL.createObjectURL(await (await apiFetch(url)).blob());
+}
+
+/** Ask for a key (the server answered 401); `refused` when the key given was not accepted. */
+function showSignIn({ refused = false, message = "" } = {}) {
+  disconnect();
+  const box = $("sign-in");
+  const error = $("sign-in-error");
+  error.textContent = message || (refused ? "That key was refused (unknown or revoked). Check it and try again." : "");
+  error.hidden = !error.textContent;
+  setStatus("connecting", "Sign in needed");
+  box.hidden = false;
+  $("sign-in-key").focus();
+}
+
+$("sign-in-form").addEventListener("submit", (event) => {
+  event.preventDefault();
+  const value = $("sign-in-key").value.trim();
+  if (!value) return;
+  apiKey = value;
+  sessionStorage.setItem(KEY_STORAGE, value);
+  $("sign-in-key").value = "";
+  $("sign-in").hidden = true;
+  $("sign-out").hidden = false;
+  loadSites();
+});
+
+$("sign-out").addEventListener("click", () => {
+  sessionStorage.removeItem(KEY_STORAGE);
+  apiKey = null;
+  location.reload();
+});
+$("sign-out").hidden = !apiKey;
 
 function setParam(name, value) {
   const url = new URL(location.href);
@@ -275,6 +326,8 @@ function connect({ retry = false } = {}) {
 
   ws.onopen = () => {
     if (ws !== socket) return;
+    // The key goes in the first message, not the URL, so it never lands in an access log.
+    if (apiKey) ws.send(JSON.stringify({ type: "auth", token: apiKey }));
     // Backoff resets once the link proves itself (a frame, or a few quiet seconds),
     // so a server that accepts and drops at once is not hammered.
     stableTimer = setTimeout(() => { if (ws === socket) backoffAttempt = 0; }, 5000);
@@ -288,11 +341,17 @@ function connect({ retry = false } = {}) {
     backoffAttempt = 0;
     handleFrame(event.data);
   };
-  ws.onclose = () => {
+  ws.onclose = (event) => {
     clearTimeout(stableTimer);
     if (ws !== socket) return;
     locus.connected = false;
     socket = null;
+    if (event.code === 4401) { showSignIn({ refused: Boolean(apiKey) }); return; }
+    if (event.code === 4403) {
+      setStatus("reconnecting", "Not allowed");
+      showMessage("This key cannot watch this site", event.reason || "Sign out and use a key for this site.");
+      return;
+    }
     scheduleReconnect();
   };
   ws.onerror = () => {}; // onclose follows and does the work
@@ -331,6 +390,8 @@ async function loadSites() {
   try {
     sites = await getJSON("/api/v1/sites");
   } catch (error) {
+    if (error.status === 401) { showSignIn({ refused: Boolean(apiKey) }); return; }
+    if (error.status === 403) { showSignIn({ message: "That key may not read this server's sites." }); return; }
     setStatus("reconnecting", "Server unreachable");
     showMessage("Cannot reach the server", `Retrying… (${error.message})`);
     setTimeout(loadSites, SITES_POLL_MS);
@@ -446,7 +507,7 @@ function selectFloor(floorId) {
   const anchors = (deployment?.anchors ?? []).filter((a) => a.floor === floorId);
   const zones = (deployment?.zones ?? []).filter((z) => z.floor === floorId);
   const imageUrl = floor?.floorplan?.image
-    ? `/api/v1/sites/${enc(locus.siteId)}/floors/${enc(floorId)}/floorplan`
+    ? imageObjectUrl(`/api/v1/sites/${enc(locus.siteId)}/floors/${enc(floorId)}/floorplan`)
     : null;
   view.setFloor({ floor, anchors, zones, imageUrl });
   if (!floor) showMessage("This site has no floors", "Add a floor to the deployment file to see a floorplan.");

@@ -125,7 +125,8 @@ export class FloorView {
     this.onNeedsRedraw();
   }
 
-  /** Show a floor; `imageUrl` is fetched only when the deployment names an image. */
+  /** Show a floor; `imageUrl` (a URL, or a promise of one) is loaded only when the deployment
+   * names an image. */
   setFloor({ floor, anchors, zones, imageUrl }) {
     this.floor = floor;
     this.anchors = anchors;
@@ -149,7 +150,7 @@ export class FloorView {
       img.onerror = () => {
         if (this.floor === floor) this.imageState = "error";
       };
-      img.src = imageUrl;
+      Promise.resolve(imageUrl).then((src) => { img.src = src; }, () => img.onerror());
     }
     this.onNeedsRedraw();
   }

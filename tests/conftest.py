@@ -70,25 +70,56 @@ class LiveServer:
     base_url: str
     app: object
     dialect: str
+    database_url: str
+    # An admin key for the server (None when it runs with LOCUS_AUTH=off).
+    admin_key: str | None = None
 
     @property
     def ws_url(self) -> str:
         return self.base_url.replace("http://", "ws://")
 
     @property
+    def headers(self) -> dict[str, str]:
+        return {"Authorization": f"Bearer {self.admin_key}"} if self.admin_key else {}
+
+    def key(self, scope: str, *, site_id: str | None = None) -> str:
+        """A new key of ``scope`` (optionally bound to ``site_id``) on this server's database."""
+        return make_key(self.database_url, scope=scope, site_id=site_id)
+
+    @property
     def services(self):
         return self.app.state.services
 
 
-def start_server(database_url: str, **settings):
+def make_key(database_url: str, *, scope: str, site_id: str | None = None) -> str:
+    """A new API key straight in the database (as ``locus auth create-key`` makes one)."""
+    from app.auth.service import create_key
+    from app.storage.db import Database, migrate_to_head
+
+    db = Database(database_url)
+    try:
+        migrate_to_head(db.engine)
+        with db.unit_of_work() as session:
+            return create_key(session, name=f"test-{scope}-{uuid.uuid4().hex[:8]}", scope=scope,
+                              site_id=site_id).secret
+    finally:
+        db.dispose()
+
+
+def start_server(database_url: str, *, auth: str = "on", **settings):
+    """A real server in a thread; with ``auth="on"`` (the default, as ``locus serve``) it comes
+    with an admin key (``LiveServer.admin_key``)."""
     import uvicorn
 
+    from app.cli import WS_MAX_BYTES
     from app.config import Settings
     from app.main import create_app
 
     port = free_port()
-    app = create_app(Settings(database_url=database_url, port=port, **settings))
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", ws="websockets-sansio"))
+    admin_key = make_key(database_url, scope="admin") if auth == "on" else None
+    app = create_app(Settings(database_url=database_url, port=port, auth=auth, **settings))
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", ws="websockets-sansio",
+                                           ws_max_size=WS_MAX_BYTES))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
     base_url = f"http://127.0.0.1:{port}"
@@ -101,7 +132,7 @@ def start_server(database_url: str, **settings):
             time.sleep(0.05)
     else:
         raise RuntimeError("test server did not start")
-    return server, thread, LiveServer(base_url, app, database_url.split(":")[0].split("+")[0])
+    return server, thread, LiveServer(base_url, app, database_url.split(":")[0].split("+")[0], database_url, admin_key)
 
 
 @pytest.fixture(scope="session")
@@ -115,7 +146,8 @@ def live_server(database_url):
 
 @pytest.fixture
 def client(live_server):
-    with httpx.Client(base_url=live_server.base_url, timeout=10) as c:
+    """An HTTP client of the shared server, with its admin key."""
+    with httpx.Client(base_url=live_server.base_url, timeout=10, headers=live_server.headers) as c:
         yield c
 
 

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import struct
+import zlib
 
 
 def square_room_deployment(site_id: str, *, size_m: float = 10.0, anchor_z_m: float = 2.0, tag_ids=None,
@@ -65,3 +67,21 @@ def rss_for(doc: dict, x_m: float, y_m: float) -> dict:
         d = max(0.5, math.dist((x_m, y_m), (ap["x_m"], ap["y_m"])))
         out[ap["bssid"]] = round(-40.0 - 25.0 * math.log10(d), 2)
     return out
+
+
+def png_floorplan(width_px: int, height_px: int) -> bytes:
+    """A plain PNG: off-white with a dark frame and a dark wall down the middle."""
+    rows = []
+    for y in range(height_px):
+        row = bytearray(b"\x00")  # filter type: none
+        for x in range(width_px):
+            dark = x < 3 or y < 3 or x >= width_px - 3 or y >= height_px - 3 or abs(x - width_px // 2) < 2
+            row += b"\x30\x30\x30" if dark else b"\xf4\xf1\xea"
+        rows.append(bytes(row))
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    header = struct.pack(">IIBBBBB", width_px, height_px, 8, 2, 0, 0, 0)
+    pixels = zlib.compress(b"".join(rows))
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", pixels) + chunk(b"IEND", b"")

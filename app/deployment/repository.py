@@ -45,6 +45,16 @@ def site_version(session: Session, site_id: str) -> int | None:
     return session.scalar(select(Site.version).where(Site.id == site_id))
 
 
+def lock_site(session: Session, site_id: str) -> int | None:
+    """The site's version, with its row locked until the transaction ends (a no-op update: on
+    PostgreSQL a row lock, on SQLite the database's write lock, taken before anything is read,
+    so the version read stays true until commit). None for an unknown site."""
+    return session.execute(
+        update(Site).where(Site.id == site_id)
+        .values(version=Site.version, updated_at=Site.updated_at).returning(Site.version)
+    ).scalar()
+
+
 def bump_version(session: Session, site_id: str) -> None:
     session.execute(update(Site).where(Site.id == site_id).values(version=Site.version + 1))
 

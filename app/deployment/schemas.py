@@ -4,27 +4,40 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
 
-EntityId = Annotated[
-    str, StringConstraints(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9._:@+\-]+$")
-]
-Bssid = Annotated[str, StringConstraints(min_length=1, max_length=64)]
+ENTITY_ID_PATTERN = r"^[A-Za-z0-9._:@+\-]+$"
+EntityId = Annotated[str, StringConstraints(min_length=1, max_length=64, pattern=ENTITY_ID_PATTERN)]
+# Free text: any characters but control characters (a NUL cannot even be stored in PostgreSQL).
+PlainText = Annotated[str, StringConstraints(pattern=r"^[^\x00-\x1f\x7f]*$")]
+Bssid = Annotated[PlainText, StringConstraints(min_length=1, max_length=64)]
 Coordinate = Annotated[float, Field(allow_inf_nan=False, ge=-100_000.0, le=100_000.0)]
 Point2 = Annotated[list[Coordinate], Field(min_length=2, max_length=2)]
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # strict: no booleans as numbers, no strings as numbers.
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+def _relative_file(value: str) -> str:
+    parts = value.replace("\\", "/").split("/")
+    if value.startswith(("/", "\\")) or ":" in parts[0] or ".." in parts or "" in parts:
+        raise ValueError("expected a file path relative to the deployment file, without '..'")
+    return value
+
+
+# A floorplan's file: relative to the deployment file, never above it.
+RelativeFile = Annotated[PlainText, StringConstraints(min_length=1, max_length=300), AfterValidator(_relative_file)]
 
 
 class SiteIn(Strict):
     id: EntityId
-    name: str = Field(default="", max_length=200)
+    name: PlainText = Field(default="", max_length=200)
 
 
 class Floorplan(Strict):
-    image: str | None = Field(default=None, max_length=300)
+    image: RelativeFile | None = None
     width_m: float = Field(gt=0, le=100_000, allow_inf_nan=False)
     height_m: float = Field(gt=0, le=100_000, allow_inf_nan=False)
 
@@ -34,14 +47,14 @@ class Wall(Strict):
     to: Point2
     attenuation_db: float = Field(default=5.0, ge=0, le=100, allow_inf_nan=False)
 
-    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+    model_config = ConfigDict(extra="forbid", strict=True, populate_by_name=True)
 
 
 class FloorIn(Strict):
     id: EntityId
     level: int = 0
-    building: str | None = Field(default=None, max_length=64)
-    name: str | None = Field(default=None, max_length=200)
+    building: PlainText | None = Field(default=None, max_length=64)
+    name: PlainText | None = Field(default=None, max_length=200)
     floorplan: Floorplan | None = None
     walls: list[Wall] = Field(default_factory=list)
 
@@ -67,7 +80,7 @@ class WifiApIn(Strict):
 class ZoneIn(Strict):
     id: EntityId
     floor: EntityId
-    name: str | None = Field(default=None, max_length=200)
+    name: PlainText | None = Field(default=None, max_length=200)
     polygon: list[Point2] = Field(min_length=3, max_length=1000)
     los_set: list[EntityId] | None = None
 
@@ -81,7 +94,7 @@ class ReferencePointIn(Strict):
 
 class TagIn(Strict):
     id: EntityId
-    name: str | None = Field(default=None, max_length=200)
+    name: PlainText | None = Field(default=None, max_length=200)
     height_m: float | None = Field(default=None, ge=0, le=10, allow_inf_nan=False)
 
 

@@ -10,10 +10,31 @@ from __future__ import annotations
 from sqlalchemy.orm import Session
 
 from app.deployment import repository
+from app.deployment.floorplans import SUFFIXES
 from app.deployment.schemas import COLLECTIONS, DeploymentDocument, ImportResult, TagIn
-from app.deployment.validation import validate_deployment
+from app.deployment.validation import DeploymentLimits, validate_deployment
 from app.errors import Conflict, LocusError, NotFound
 from app.storage.models import Site, Tag
+
+
+class PreconditionFailed(LocusError):
+    def __init__(self, message: str):
+        super().__init__(message, status=412, field="if-match")
+
+
+def check_version(session: Session, site_id: str, expected: int | None) -> int | None:
+    """Lock the site's row for this transaction and return its version; with ``expected`` (the
+    ``If-Match`` of an edit), refuse with 412 unless the site is still at that version, so of
+    two operators editing at once the second is told instead of silently overwriting."""
+    version = repository.lock_site(session, site_id)
+    if expected is not None and version != expected:
+        if version is None:
+            raise PreconditionFailed(f"If-Match names version {expected} of site {site_id!r}, which does not exist")
+        raise PreconditionFailed(
+            f"site {site_id!r} is at version {version}, not {expected}: someone changed it since you read it; "
+            "reload it, apply your edit again and resend"
+        )
+    return version
 
 
 def require_site(session: Session, site_id: str) -> Site:
@@ -45,13 +66,16 @@ def _sync_tags(session: Session, site_id: str, tags: list[TagIn]) -> bool:
     return changed
 
 
-def import_document(session: Session, doc: DeploymentDocument, *, site_id: str | None = None) -> ImportResult:
-    """Create or replace a site's deployment with ``doc``; importing twice changes nothing."""
+def import_document(session: Session, doc: DeploymentDocument, *, site_id: str | None = None,
+                    expected_version: int | None = None, limits: DeploymentLimits | None = None) -> ImportResult:
+    """Create or replace a site's deployment with ``doc``; importing twice changes nothing.
+    ``expected_version``: refuse (412) unless the site is at that version."""
     if site_id is not None and doc.site.id != site_id:
         raise LocusError(
             f"document is for site {doc.site.id!r}, not {site_id!r}", field="site.id"
         )
-    validate_deployment(doc)
+    validate_deployment(doc, limits)
+    check_version(session, doc.site.id, expected_version)
     site = repository.get_site(session, doc.site.id)
     changed = False
     if site is None:
@@ -94,13 +118,14 @@ def get_item(session: Session, site_id: str, collection: str, item_id: str) -> d
     raise NotFound(f"no {collection[:-1].replace('_', ' ')} {item_id!r} on site {site_id!r}")
 
 
-def put_item(session: Session, site_id: str, collection: str, item: dict, *, item_id: str | None) -> tuple[dict, bool]:
-    """Create or replace one item; returns the stored item and whether it was new."""
+def put_item(session: Session, site_id: str, collection: str, parsed, *, item_id: str | None,
+             expected_version: int | None = None, limits: DeploymentLimits | None = None) -> tuple[dict, bool]:
+    """Create or replace one item (already validated as the collection's model); returns the
+    stored item and whether it was new."""
     key = _item_key(collection)
-    model = COLLECTIONS[collection][0]
-    parsed = model.model_validate(item)
     if item_id is not None and getattr(parsed, key) != item_id:
         raise LocusError(f"body says {getattr(parsed, key)!r}, path says {item_id!r}", field=key)
+    check_version(session, site_id, expected_version)
     doc = export_document(session, site_id)
     items = list(getattr(doc, collection))
     position = next((i for i, old in enumerate(items) if getattr(old, key) == getattr(parsed, key)), None)
@@ -111,12 +136,14 @@ def put_item(session: Session, site_id: str, collection: str, item: dict, *, ite
         raise Conflict(f"{key} {getattr(parsed, key)!r} exists already; PUT it to replace it", field=key)
     else:
         items[position] = parsed
-    import_document(session, doc.model_copy(update={collection: items}))
+    import_document(session, doc.model_copy(update={collection: items}), limits=limits)
     return parsed.model_dump(mode="json", by_alias=True, exclude_none=True), created
 
 
-def delete_item(session: Session, site_id: str, collection: str, item_id: str) -> None:
+def delete_item(session: Session, site_id: str, collection: str, item_id: str, *,
+                expected_version: int | None = None) -> None:
     key = _item_key(collection)
+    check_version(session, site_id, expected_version)
     doc = export_document(session, site_id)
     items = [item for item in getattr(doc, collection) if getattr(item, key) != item_id]
     if len(items) == len(getattr(doc, collection)):
@@ -134,22 +161,23 @@ def create_site(session: Session, site_id: str, name: str) -> ImportResult:
     return import_document(session, DeploymentDocument.model_validate({"site": {"id": site_id, "name": name}}))
 
 
-def rename_site(session: Session, site_id: str, name: str) -> ImportResult:
+def rename_site(session: Session, site_id: str, name: str, *, expected_version: int | None = None) -> ImportResult:
+    check_version(session, site_id, expected_version)
     doc = export_document(session, site_id)
     return import_document(session, doc.model_copy(update={"site": doc.site.model_copy(update={"name": name})}))
 
 
-def delete_site(session: Session, site_id: str) -> None:
+def delete_site(session: Session, site_id: str, *, expected_version: int | None = None) -> None:
+    check_version(session, site_id, expected_version)
     if not repository.delete_site(session, site_id):
         raise NotFound(f"unknown site {site_id!r}")
 
 
-IMAGE_SUFFIXES = {"image/png": "png", "image/jpeg": "jpg", "image/svg+xml": "svg", "image/webp": "webp",
-                  "image/gif": "gif"}
-
-
-def attach_floorplan(session: Session, site_id: str, floor_id: str, content_type: str, data: bytes) -> None:
-    """Store a floor's image; a floor that names no image file gets one, so clients fetch it."""
+def attach_floorplan(session: Session, site_id: str, floor_id: str, content_type: str, data: bytes, *,
+                     expected_version: int | None = None) -> None:
+    """Store a floor's image (checked already: :func:`app.deployment.floorplans.check_image`);
+    a floor that names no image file gets one, so clients fetch it."""
+    check_version(session, site_id, expected_version)
     doc = export_document(session, site_id)
     floors = {f.id: f for f in doc.floors}
     floor = floors.get(floor_id)
@@ -164,7 +192,7 @@ def attach_floorplan(session: Session, site_id: str, floor_id: str, content_type
     repository.put_floorplan(session, site_id, floor_id, content_type, data)
     if floor.floorplan.image is None:
         named = floor.model_copy(update={"floorplan": floor.floorplan.model_copy(
-            update={"image": f"{floor_id}.{IMAGE_SUFFIXES.get(content_type, 'img')}"})})
+            update={"image": f"{floor_id}.{SUFFIXES.get(content_type, 'img')}"})})
         import_document(session, doc.model_copy(update={"floors": [named if f.id == floor_id else f for f in doc.floors]}))
     else:
         repository.bump_version(session, site_id)
@@ -182,9 +210,11 @@ def site_settings(session: Session, site_id: str, *, defaults: dict) -> dict:
 
 
 def put_site_settings(session: Session, site_id: str, *, method: str | None, nlos_classifier: str | None,
-                      methods: dict, classifiers: tuple[str, ...], defaults: dict) -> dict:
+                      methods: dict, classifiers: tuple[str, ...], defaults: dict,
+                      expected_version: int | None = None) -> dict:
     """Set the site's estimation method and NLOS classifier (None: the server's
     LOCUS_METHOD / LOCUS_NLOS_CLASSIFIER)."""
+    check_version(session, site_id, expected_version)
     require_site(session, site_id)
     if method is not None and method not in methods:
         raise LocusError(f"unknown method {method!r}; expected one of {sorted(methods)}", field="method")

@@ -4,12 +4,45 @@ from __future__ import annotations
 
 import numpy as np
 
-from app.deployment.schemas import DeploymentDocument
-from app.errors import LocusError
+from dataclasses import dataclass
+
+from app.deployment.schemas import COLLECTIONS, DeploymentDocument
+from app.errors import LocusError, TooLarge
 from app.estimation.geometry import polygon_area_m2
 
 # Anchors are mounted on walls, so allow them a little outside the drawn floor.
 ANCHOR_MARGIN_M = 0.5
+
+
+@dataclass(frozen=True)
+class DeploymentLimits:
+    """How big a deployment may be (LOCUS_MAX_WALLS, LOCUS_MAX_ZONES, LOCUS_MAX_ITEMS_PER_COLLECTION):
+    every edit re-validates the whole document, so its size bounds the cost of each edit."""
+
+    max_walls: int = 5000
+    max_zones: int = 1000
+    max_items_per_collection: int = 10_000
+
+    @classmethod
+    def from_settings(cls, settings) -> DeploymentLimits:
+        return cls(max_walls=settings.max_walls, max_zones=settings.max_zones,
+                   max_items_per_collection=settings.max_items_per_collection)
+
+
+def check_limits(doc: DeploymentDocument, limits: DeploymentLimits) -> None:
+    """413 naming the first count past its limit."""
+    walls = sum(len(floor.walls) for floor in doc.floors)
+    if walls > limits.max_walls:
+        raise TooLarge(f"{walls} walls in the deployment; at most {limits.max_walls} (LOCUS_MAX_WALLS)",
+                       field="floors[].walls")
+    if len(doc.zones) > limits.max_zones:
+        raise TooLarge(f"{len(doc.zones)} zones in the deployment; at most {limits.max_zones} (LOCUS_MAX_ZONES)",
+                       field="zones")
+    for collection in COLLECTIONS:
+        n = len(getattr(doc, collection))
+        if collection != "zones" and n > limits.max_items_per_collection:
+            raise TooLarge(f"{n} {collection} in the deployment; at most {limits.max_items_per_collection} "
+                           "(LOCUS_MAX_ITEMS_PER_COLLECTION)", field=collection)
 
 
 def _duplicates(items, key: str, collection: str) -> list[dict]:
@@ -85,8 +118,9 @@ def deployment_errors(doc: DeploymentDocument) -> list[dict]:
     return errors
 
 
-def validate_deployment(doc: DeploymentDocument) -> None:
-    """Raise one 422 naming every problem, or return quietly."""
+def validate_deployment(doc: DeploymentDocument, limits: DeploymentLimits | None = None) -> None:
+    """Raise a 413 past a limit, else one 422 naming every problem, or return quietly."""
+    check_limits(doc, limits or DeploymentLimits())
     errors = deployment_errors(doc)
     if errors:
         raise LocusError.from_errors(errors)

@@ -2,43 +2,31 @@
 
 from __future__ import annotations
 
-import json
-
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
+from app.auth.dependencies import IngestKey
+from app.bodies import require_media_type
 from app.dependencies import ServicesDep
-from app.errors import LocusError
 from app.ingestion import service
 from app.ingestion.schemas import Accepted, UwbReportIn, WifiScanIn
+from app.openapi import body_of, errors_for
 
 router = APIRouter(prefix="/api/v1/measurements", tags=["ingestion"])
+ANSWERS = errors_for(400, 401, 403, 413, 415, 422, 503)
 
 
-def parse_json(body: bytes) -> object:
-    if not body:
-        raise LocusError("empty body: send a report or an array of reports", field="body")
-    try:
-        return json.loads(body)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise LocusError(f"body is not valid JSON ({exc})", status=400, field="body") from None
-
-
-def _body_schema(model) -> dict:
-    ref = {"$ref": f"#/components/schemas/{model.__name__}"}
-    return {"requestBody": {"required": True, "content": {"application/json": {
-        "schema": {"oneOf": [ref, {"type": "array", "items": ref}]}}}}}
-
-
-async def _ingest(request: Request, services: ServicesDep, ingest) -> JSONResponse:
+async def _ingest(request: Request, services: ServicesDep, principal, model, ingest) -> JSONResponse:
+    require_media_type(request)
     body = await request.body()
+    settings = services.settings
 
     def store() -> service.IngestResult:
         # Parsing and validating thousands of reports is CPU work: off the event loop too.
-        payload = parse_json(body)
+        items, many = service.parse_reports(body, model, max_reports=settings.max_reports_per_request)
         with services.db.unit_of_work() as session:
-            return ingest(session, payload, services.sites.get, services.settings)
+            return ingest(session, items, services.sites.get, settings, many=many, principal=principal)
 
     result = await run_in_threadpool(store)  # committed: the reports are stored
     await services.locator.submit(result.reports)
@@ -46,14 +34,16 @@ async def _ingest(request: Request, services: ServicesDep, ingest) -> JSONRespon
     return JSONResponse(status_code=202, content=body.model_dump())
 
 
-@router.post("/uwb", status_code=202, response_model=Accepted, openapi_extra=_body_schema(UwbReportIn))
-async def post_uwb(request: Request, services: ServicesDep):
+@router.post("/uwb", status_code=202, response_model=Accepted, responses=ANSWERS,
+             openapi_extra=body_of(UwbReportIn, array=True))
+async def post_uwb(request: Request, services: ServicesDep, principal: IngestKey):
     """UWB ranging reports: ``ranges`` with optional diagnostics, or a FAUL ``distances_m``
     vector. Stored before the 202; a repeated (gateway_id, seq) is accepted once."""
-    return await _ingest(request, services, service.ingest_uwb)
+    return await _ingest(request, services, principal, UwbReportIn, service.ingest_uwb)
 
 
-@router.post("/wifi", status_code=202, response_model=Accepted, openapi_extra=_body_schema(WifiScanIn))
-async def post_wifi(request: Request, services: ServicesDep):
+@router.post("/wifi", status_code=202, response_model=Accepted, responses=ANSWERS,
+             openapi_extra=body_of(WifiScanIn, array=True))
+async def post_wifi(request: Request, services: ServicesDep, principal: IngestKey):
     """WiFi scans. APs the deployment does not list are ignored and counted in ``ignored_aps``."""
-    return await _ingest(request, services, service.ingest_wifi)
+    return await _ingest(request, services, principal, WifiScanIn, service.ingest_wifi)

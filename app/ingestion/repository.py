@@ -31,29 +31,34 @@ def register_tags(session: Session, tags: dict[str, str]) -> None:
         session.execute(statement, [{"id": t, "site_id": s} for t, s in tags.items()])
 
 
-def insert_uwb(session: Session, rows: list[dict]) -> set[tuple[str, int]] | None:
-    """Store reports; returns the (gateway_id, seq) pairs newly stored (None = all were)."""
+def insert_uwb(session: Session, rows: list[dict]) -> list[int | None]:
+    """Store reports; returns each row's new id, None for a repeated (gateway_id, seq)."""
     if not rows:
-        return set()
-    keyed = [r for r in rows if r["gateway_id"] is not None and r["seq"] is not None]
-    plain = [r for r in rows if r["gateway_id"] is None or r["seq"] is None]
+        return []
+    ids: list[int | None] = [None] * len(rows)
+    keyed = [i for i, r in enumerate(rows) if r["gateway_id"] is not None and r["seq"] is not None]
+    plain = [i for i, r in enumerate(rows) if r["gateway_id"] is None or r["seq"] is None]
     if plain:
-        session.execute(_insert(session, UwbMeasurement), plain)
-    if not keyed:
-        return None
-    statement = (
-        _insert(session, UwbMeasurement)
-        .on_conflict_do_nothing(index_elements=["gateway_id", "seq"])
-        .returning(UwbMeasurement.gateway_id, UwbMeasurement.seq)
-    )
-    stored: set[tuple[str, int]] = set()
-    # One statement per chunk keeps RETURNING rows and parameters in one round trip.
-    for start in range(0, len(keyed), 500):
-        result = session.execute(statement.values(keyed[start : start + 500]))
-        stored.update((g, s) for g, s in result.all())
-    return stored
+        statement = _insert(session, UwbMeasurement).returning(UwbMeasurement.id, sort_by_parameter_order=True)
+        for i, new_id in zip(plain, session.scalars(statement, [rows[i] for i in plain])):
+            ids[i] = new_id
+    if keyed:
+        statement = (
+            _insert(session, UwbMeasurement)
+            .on_conflict_do_nothing(index_elements=["gateway_id", "seq"])
+            .returning(UwbMeasurement.id, UwbMeasurement.gateway_id, UwbMeasurement.seq)
+        )
+        where = {(rows[i]["gateway_id"], rows[i]["seq"]): i for i in keyed}
+        # One statement per chunk keeps RETURNING rows and parameters in one round trip.
+        for start in range(0, len(keyed), 500):
+            chunk = [rows[i] for i in keyed[start : start + 500]]
+            for new_id, gateway_id, seq in session.execute(statement.values(chunk)).all():
+                ids[where[(gateway_id, seq)]] = new_id
+    return ids
 
 
-def insert_wifi(session: Session, rows: list[dict]) -> None:
-    if rows:
-        session.execute(_insert(session, WifiScan), rows)
+def insert_wifi(session: Session, rows: list[dict]) -> list[int]:
+    if not rows:
+        return []
+    statement = _insert(session, WifiScan).returning(WifiScan.id, sort_by_parameter_order=True)
+    return list(session.scalars(statement, rows))

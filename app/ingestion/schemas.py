@@ -7,12 +7,13 @@ from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, field_validator, model_validator
 
-from app.deployment.schemas import Bssid, EntityId
+from app.deployment.schemas import Bssid, EntityId, PlainText
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 PowerDbm = Annotated[float, Field(allow_inf_nan=False, ge=-200.0, le=30.0)]
 # Epoch seconds between 1970 and 2200 (an ISO 8601 string is converted on the way in).
-EpochS = Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=7_258_118_400.0)]
+MAX_EPOCH_S = 7_258_118_400.0
+EpochS = Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=MAX_EPOCH_S)]
 
 
 def to_epoch_s(value: float | str | None, *, now_s: float) -> float:
@@ -32,7 +33,8 @@ def to_epoch_s(value: float | str | None, *, now_s: float) -> float:
 
 
 class _Payload(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # strict: a boolean is not a distance nor a time, a string is not a number.
+    model_config = ConfigDict(extra="forbid", strict=True)
 
     tag_id: EntityId
     site_id: EntityId | None = None
@@ -47,11 +49,14 @@ class _Payload(BaseModel):
     def _parse_iso(cls, value):
         if isinstance(value, str):
             return to_epoch_s(value, now_s=0.0)
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and value > MAX_EPOCH_S:
+            hint = " (milliseconds? divide by 1000)" if value < MAX_EPOCH_S * 1000 else ""
+            raise ValueError(f"{value} is not a time Locus can take: epoch seconds are expected{hint}")
         return value
 
 
 class RangeIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
     anchor_id: EntityId
     distance_m: Finite = Field(ge=0.0)
@@ -63,7 +68,7 @@ class RangeIn(BaseModel):
 class UwbReportIn(_Payload):
     """A ranging round: ``ranges`` with diagnostics, or the FAUL distance vector."""
 
-    gateway_id: Annotated[str, StringConstraints(min_length=1, max_length=64)] | None = None
+    gateway_id: Annotated[PlainText, StringConstraints(min_length=1, max_length=64)] | None = None
     seq: int | None = Field(default=None, ge=0, le=2**62)
     ranges: list[RangeIn] | None = Field(default=None, max_length=1000)
     distances_m: list[Annotated[float, Field(allow_inf_nan=False, ge=0.0)]] | None = Field(default=None, max_length=10_000)

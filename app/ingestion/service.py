@@ -1,7 +1,9 @@
 """Ingestion: validate a whole request against the deployment, then store it at once.
 
 Nothing of a request is stored unless every report in it is valid; the caller's unit of work
-commits. The reports come back in the engine's plain form for the locator.
+commits. The reports come back in the engine's plain form, each with the id it was stored
+under, for the locator. The engine form is built from the stored row (:func:`uwb_report_from_row`),
+so a report located after a restart is exactly the report located live.
 """
 
 from __future__ import annotations
@@ -10,18 +12,23 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from pydantic import BaseModel, TypeAdapter, ValidationError
+from pydantic import BaseModel, TypeAdapter
 from sqlalchemy.orm import Session
 
+from app.auth.service import OPEN, Principal
+from app.bodies import parse_json
 from app.config import Settings
-from app.errors import LocusError, validation_errors
+from app.errors import LocusError, TooLarge
 from app.ingestion import repository
 from app.ingestion.schemas import UwbReportIn, WifiScanIn, to_epoch_s
 from app.locating.reports import RangeReading, UwbReport, WifiScanReport
 from app.locating.site_model import SiteModel
-from app.storage.types import epoch_to_datetime
+from app.storage.types import datetime_to_epoch, epoch_to_datetime
 
 SiteModels = Callable[[str], SiteModel | None]
+_ADAPTERS: dict[type[BaseModel], tuple[TypeAdapter, TypeAdapter]] = {
+    model: (TypeAdapter(model), TypeAdapter(list[model])) for model in (UwbReportIn, WifiScanIn)
+}
 
 
 @dataclass
@@ -32,26 +39,20 @@ class IngestResult:
     reports: list[UwbReport | WifiScanReport]
 
 
-def parse_payload(payload: object, model: type[BaseModel], *, max_reports: int) -> list:
-    """A single report or an array of them, validated; errors name the field."""
-    many = isinstance(payload, list)
-    items = payload if many else [payload]
+def parse_reports(body: bytes, model: type[BaseModel], *, max_reports: int) -> tuple[list, bool]:
+    """A single report or an array of them from a JSON body: (items, whether it was an array).
+    400 for a body that is not JSON, 422 naming each bad field, 413 past ``max_reports``."""
+    one, many = _ADAPTERS[model]
+    is_array = body.lstrip()[:1] == b"["
+    items = parse_json(body, many if is_array else one)
+    if not is_array:
+        return [items], False
     if not items:
         raise LocusError("empty array: send at least one report", field="body")
     if len(items) > max_reports:
-        raise LocusError(
-            f"{len(items)} reports in one request; at most {max_reports} (LOCUS_MAX_REPORTS_PER_REQUEST)",
-            status=413,
-            field="body",
-        )
-    try:
-        return TypeAdapter(list[model]).validate_python(items)
-    except ValidationError as exc:
-        errors = validation_errors(exc.errors())
-        if not many:  # "[0].ranges" reads oddly for a single object
-            for error in errors:
-                error["field"] = error["field"].removeprefix("[0]").removeprefix(".") or "body"
-        raise LocusError.from_errors(errors) from None
+        raise TooLarge(f"{len(items)} reports in one request; at most {max_reports} (LOCUS_MAX_REPORTS_PER_REQUEST)",
+                       field="body")
+    return items, True
 
 
 def _where(i: int, many: bool, field: str) -> str:
@@ -65,8 +66,11 @@ def resolve_sites(
     settings: Settings,
     *,
     many: bool,
+    principal: Principal = OPEN,
 ) -> tuple[list[SiteModel | None], dict[str, str], list[dict]]:
-    """The site of each report (given, or implied by its tag), tags to register, errors."""
+    """The site of each report (given, or implied by its tag), tags to register, errors.
+
+    A key bound to one site may post for that site only (403)."""
     known = repository.tag_sites(session, {item.tag_id for item in items})
     new_tags: dict[str, str] = {}
     models: list[SiteModel | None] = []
@@ -75,6 +79,8 @@ def resolve_sites(
         tag_site = known.get(item.tag_id) or new_tags.get(item.tag_id)
         site_id = item.site_id or tag_site
         model = None
+        if site_id is not None and not principal.may_use(site_id):
+            principal.require_site(site_id, field=_where(i, many, "site_id"))
         if site_id is None:
             errors.append({"field": _where(i, many, "site_id"),
                            "message": f"unknown tag {item.tag_id!r}: name its site_id to register it"})
@@ -90,7 +96,41 @@ def resolve_sites(
             else:
                 new_tags[item.tag_id] = site_id
         models.append(model)
+    if len(new_tags) > settings.max_new_tags_per_request:
+        raise TooLarge(f"this request would register {len(new_tags)} new tags; at most "
+                       f"{settings.max_new_tags_per_request} (LOCUS_MAX_NEW_TAGS_PER_REQUEST): register tags in the "
+                       "deployment, or send fewer at once", field="tag_id")
     return models, new_tags, errors
+
+
+def readings_from_stored(ranges: list[dict] | None, distances_m: list[float] | None,
+                         model: SiteModel) -> tuple[RangeReading, ...]:
+    """A stored report's ranges in the engine's form: the ``ranges`` form as given, or the
+    distance vector's measured (non-zero) elements by anchor index. Anchors the deployment no
+    longer has (an edit after the report came in) are left out."""
+    if ranges is not None:
+        return tuple(
+            RangeReading(r["anchor_id"], r["distance_m"], r.get("rx_power_dbm"), r.get("fp_power_dbm"),
+                         tuple(r["samples_m"]) if r.get("samples_m") else None)
+            for r in ranges if r["anchor_id"] in model.anchor_floor
+        )
+    readings = []
+    for index, distance_m in enumerate(distances_m or ()):
+        anchor_id = model.anchor_by_index.get(index) if distance_m else None
+        if anchor_id is not None:
+            readings.append(RangeReading(anchor_id, distance_m))
+    return tuple(readings)
+
+
+def uwb_report_from_row(row: dict, model: SiteModel) -> UwbReport:
+    """The engine's report for a stored ``uwb_measurements`` row (as a dict of its columns)."""
+    return UwbReport(model.site_id, row["tag_id"], datetime_to_epoch(row["timestamp"]),
+                     readings_from_stored(row["ranges"], row["distances_m"], model), id=row.get("id"))
+
+
+def wifi_report_from_row(row: dict, model: SiteModel) -> WifiScanReport:
+    known = {b: v for b, v in row["rss"].items() if b in model.ap_columns}
+    return WifiScanReport(model.site_id, row["tag_id"], datetime_to_epoch(row["timestamp"]), known, id=row.get("id"))
 
 
 def uwb_reports(
@@ -107,7 +147,7 @@ def uwb_reports(
     for i, (item, model) in enumerate(zip(items, models)):
         if model is None:
             continue
-        readings: list[RangeReading] = []
+        anchors: list[str] = []
         if item.ranges is not None:
             for j, r in enumerate(item.ranges):
                 where = _where(i, many, f"ranges[{j}]")
@@ -118,8 +158,7 @@ def uwb_reports(
                     errors.append({"field": f"{where}.distance_m",
                                    "message": f"{r.distance_m} m exceeds the {limit_m} m limit (LOCUS_MAX_DISTANCE_M)"})
                 else:
-                    readings.append(RangeReading(r.anchor_id, r.distance_m, r.rx_power_dbm, r.fp_power_dbm,
-                                                 tuple(r.samples_m) if r.samples_m else None))
+                    anchors.append(r.anchor_id)
             stored_ranges = [r.model_dump(exclude_none=True) for r in item.ranges]
         else:
             for index, distance_m in enumerate(item.distances_m):
@@ -133,42 +172,47 @@ def uwb_reports(
                     errors.append({"field": where,
                                    "message": f"{distance_m} m exceeds the {limit_m} m limit (LOCUS_MAX_DISTANCE_M)"})
                 else:
-                    readings.append(RangeReading(anchor_id, distance_m))
+                    anchors.append(anchor_id)
             stored_ranges = None
-        if len({r.anchor_id for r in readings}) != len(readings):
+        if len(set(anchors)) != len(anchors):
             errors.append({"field": _where(i, many, "ranges"), "message": "an anchor appears twice in one report"})
         timestamp_s = to_epoch_s(item.timestamp, now_s=now_s)
-        rows.append({
+        row = {
             "site_id": model.site_id, "tag_id": item.tag_id, "timestamp": epoch_to_datetime(timestamp_s),
             "gateway_id": item.gateway_id, "seq": item.seq, "ranges": stored_ranges,
             "distances_m": item.distances_m,
-        })
-        reports.append(UwbReport(model.site_id, item.tag_id, timestamp_s, tuple(readings)))
+        }
+        rows.append(row)
+        reports.append(UwbReport(model.site_id, item.tag_id, timestamp_s,
+                                 readings_from_stored(stored_ranges, item.distances_m, model)))
     return rows, reports, errors
 
 
 def wifi_reports(
-    items: list[WifiScanIn], models: list[SiteModel], *, now_s: float
+    items: list[WifiScanIn], models: list[SiteModel], *, now_s: float, max_aps: int | None = None, many: bool = False
 ) -> tuple[list[dict], list[WifiScanReport], int]:
     """(rows to store, engine reports, how many AP entries were unknown and ignored)."""
     rows: list[dict] = []
     reports: list[WifiScanReport] = []
     ignored = 0
-    for item, model in zip(items, models):
-        # APs the deployment does not list (a neighbour's router) are ignored and counted.
+    for i, (item, model) in enumerate(zip(items, models)):
+        if max_aps is not None and len(item.rss) > max_aps:
+            raise TooLarge(f"scan names {len(item.rss)} APs; at most {max_aps} (LOCUS_MAX_APS_PER_SCAN)",
+                           field=_where(i, many, "rss"))
+        # APs the deployment does not list (a neighbour's router) are ignored and counted; only
+        # the known ones are stored, so a scan full of strangers costs nothing to keep.
         known = {b: v for b, v in item.rss.items() if b in model.ap_columns}
         ignored += len(item.rss) - len(known)
         timestamp_s = to_epoch_s(item.timestamp, now_s=now_s)
         rows.append({"site_id": model.site_id, "tag_id": item.tag_id,
-                     "timestamp": epoch_to_datetime(timestamp_s), "rss": item.rss})
+                     "timestamp": epoch_to_datetime(timestamp_s), "rss": known})
         reports.append(WifiScanReport(model.site_id, item.tag_id, timestamp_s, known))
     return rows, reports, ignored
 
 
-def ingest_uwb(session: Session, payload: object, site_models: SiteModels, settings: Settings) -> IngestResult:
-    many = isinstance(payload, list)
-    items: list[UwbReportIn] = parse_payload(payload, UwbReportIn, max_reports=settings.max_reports_per_request)
-    models, new_tags, errors = resolve_sites(session, items, site_models, settings, many=many)
+def ingest_uwb(session: Session, items: list[UwbReportIn], site_models: SiteModels, settings: Settings, *,
+               many: bool, principal: Principal = OPEN) -> IngestResult:
+    models, new_tags, errors = resolve_sites(session, items, site_models, settings, many=many, principal=principal)
     rows, reports, report_errors = uwb_reports(items, models, settings, many=many, now_s=time.time())
     errors += report_errors
     if errors:
@@ -185,25 +229,19 @@ def ingest_uwb(session: Session, payload: object, site_models: SiteModels, setti
         unique_rows.append(row)
         unique_reports.append(report)
     repository.register_tags(session, new_tags)
-    stored = repository.insert_uwb(session, unique_rows)
-    if stored is not None:
-        keep = [
-            row["gateway_id"] is None or row["seq"] is None or (row["gateway_id"], row["seq"]) in stored
-            for row in unique_rows
-        ]
-        unique_reports = [r for r, k in zip(unique_reports, keep) if k]
-    return IngestResult(
-        accepted=len(unique_reports), duplicates=len(items) - len(unique_reports), ignored_aps=0, reports=unique_reports
-    )
+    ids = repository.insert_uwb(session, unique_rows)
+    stored = [report.with_id(report_id) for report, report_id in zip(unique_reports, ids) if report_id is not None]
+    return IngestResult(accepted=len(stored), duplicates=len(items) - len(stored), ignored_aps=0, reports=stored)
 
 
-def ingest_wifi(session: Session, payload: object, site_models: SiteModels, settings: Settings) -> IngestResult:
-    many = isinstance(payload, list)
-    items: list[WifiScanIn] = parse_payload(payload, WifiScanIn, max_reports=settings.max_reports_per_request)
-    models, new_tags, errors = resolve_sites(session, items, site_models, settings, many=many)
+def ingest_wifi(session: Session, items: list[WifiScanIn], site_models: SiteModels, settings: Settings, *,
+                many: bool, principal: Principal = OPEN) -> IngestResult:
+    models, new_tags, errors = resolve_sites(session, items, site_models, settings, many=many, principal=principal)
     if errors:
         raise LocusError.from_errors(errors)
-    rows, reports, ignored = wifi_reports(items, models, now_s=time.time())
+    rows, reports, ignored = wifi_reports(items, models, now_s=time.time(), max_aps=settings.max_aps_per_scan,
+                                          many=many)
     repository.register_tags(session, new_tags)
-    repository.insert_wifi(session, rows)
-    return IngestResult(accepted=len(rows), duplicates=0, ignored_aps=ignored, reports=reports)
+    ids = repository.insert_wifi(session, rows)
+    stored = [report.with_id(report_id) for report, report_id in zip(reports, ids)]
+    return IngestResult(accepted=len(rows), duplicates=0, ignored_aps=ignored, reports=stored)

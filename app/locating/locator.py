@@ -3,13 +3,29 @@ loop, stores the fixes and hands them to the bus.
 
 One locator per process: it is the engine's only caller, so per-tag state needs no lock, and
 reports are solved in arrival order.
+
+Every acknowledged report gets its fix, once:
+
+- A report is stored (and acknowledged) before it is queued here; its fix is stored in the
+  transaction that marks the report located (:class:`ReportStore`), and only for reports that
+  were still unmarked, so nothing is stored twice even when two processes locate one report.
+- At start, the reports left unlocated by a crash are located first, oldest first, from the
+  database (up to the newest id at start: what arrives later comes through the queue).
+- When the database fails while fixes are being stored, the batch is kept and stored again
+  with backoff until it goes through, so nothing between the outage and the recovery is lost
+  and the order per tag is kept.
+- Every ``sweep_s``, reports that have waited unlocated for longer than ``stale_after_s`` (a
+  worker that died, a batch that failed) are located.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import time
+from collections import deque
 from collections.abc import Awaitable, Callable, Sequence
+from typing import Protocol
 
 from app.locating.engine import Engine, LocateResult
 from app.locating.reports import Report
@@ -17,29 +33,56 @@ from app.locating.reports import Report
 log = logging.getLogger("locus.locator")
 
 
+class ReportStore(Protocol):
+    """Where located reports go (the server's database; see ``app.positions.repository``)."""
+
+    def store(self, batch: Sequence[Report], result: LocateResult) -> LocateResult:
+        """Mark the batch's reports located and store the fixes of those that were not yet;
+        returns the part of ``result`` stored. Raises ``DatabaseUnavailable`` when it cannot."""
+
+    def newest_ids(self) -> dict[str, int]:
+        """The newest stored report id per kind ("uwb", "wifi")."""
+
+    def unlocated(self, *, up_to: dict[str, int] | None, older_than_s: float | None, limit: int) -> list[Report]:
+        """Stored reports not yet located, oldest first: with ids up to ``up_to`` per kind, or
+        received more than ``older_than_s`` ago."""
+
+
 class Locator:
     def __init__(
         self,
         engine: Engine,
         *,
-        store: Callable[[LocateResult], None],
+        reports: ReportStore,
         publish: Callable[[list[dict], list[dict]], Awaitable[None]],
         batch_max: int = 2048,
         queue_reports: int = 200_000,
+        sweep_s: float = 60.0,
+        stale_after_s: float = 30.0,
+        unavailable: tuple[type[BaseException], ...] = (),
     ):
         self.engine = engine
-        self._store = store
+        self._reports = reports
         self._publish = publish
         self._batch_max = batch_max
+        self._sweep_s = sweep_s
+        self._stale_after_s = stale_after_s
+        self._unavailable = unavailable
         self._queue: asyncio.Queue[Sequence[Report]] = asyncio.Queue(maxsize=max(1, queue_reports // 64))
+        self._submitted_at: deque[float] = deque()
         self._task: asyncio.Task | None = None
+        self._recovered = asyncio.Event()
         self.fixes_total = 0
         self.reports_total = 0
+        self.recovered_total = 0
+        # Set while a batch waits for the database to come back (monotonic seconds).
+        self.stalled_since: float | None = None
 
     async def submit(self, reports: Sequence[Report]) -> None:
         """Queue a request's reports; waits (back-pressure) when the locator is far behind."""
         if reports:
             await self._queue.put(reports)
+            self._submitted_at.append(time.monotonic())
 
     def start(self) -> None:
         self._task = asyncio.create_task(self._run(), name="locus-locator")
@@ -53,31 +96,109 @@ class Locator:
                 pass
 
     async def drain(self) -> None:
-        """Wait until everything queued so far has been located, stored and published."""
+        """Wait until the reports left from before the start, and everything queued so far,
+        have been located, stored and published."""
+        await self._recovered.wait()
         await self._queue.join()
 
+    @property
+    def lag_s(self) -> float:
+        """How long the oldest report still waiting here has waited."""
+        return time.monotonic() - self._submitted_at[0] if self._submitted_at else 0.0
+
+    @property
+    def recovering(self) -> bool:
+        return not self._recovered.is_set()
+
     async def _run(self) -> None:
+        await self._recover_from_before_start()
+        next_sweep = time.monotonic() + self._sweep_s
         while True:
-            chunks = [await self._queue.get()]
-            size = len(chunks[0])
+            try:
+                first = await asyncio.wait_for(self._queue.get(), timeout=max(0.0, next_sweep - time.monotonic()))
+            except asyncio.TimeoutError:
+                await self._sweep(up_to=None, older_than_s=self._stale_after_s)
+                next_sweep = time.monotonic() + self._sweep_s
+                continue
+            chunks = [first]
+            size = len(first)
             while size < self._batch_max and not self._queue.empty():
                 chunks.append(self._queue.get_nowait())
                 size += len(chunks[-1])
             batch = [report for chunk in chunks for report in chunk]
             try:
-                result = await asyncio.to_thread(self._locate_and_store, batch)
-                await self._publish([f.to_dict() for f in result.fixes], [e.to_dict() for e in result.events])
-                self.reports_total += len(batch)
-                self.fixes_total += len(result.fixes)
-            except asyncio.CancelledError:
-                raise
-            except Exception:
-                log.exception("locating a batch of %d reports failed", len(batch))
+                await self._process(batch)
             finally:
                 for _ in chunks:
                     self._queue.task_done()
+                    self._submitted_at.popleft()
 
-    def _locate_and_store(self, batch: list[Report]) -> LocateResult:
-        result = self.engine.locate(batch)
-        self._store(result)
-        return result
+    async def _recover_from_before_start(self) -> None:
+        try:
+            up_to = await self._with_database(self._reports.newest_ids)
+            n = await self._sweep(up_to=up_to, older_than_s=None)
+            if n:
+                log.warning("located %d stored reports that had no fix (left by a crash or an outage)", n)
+        finally:
+            self._recovered.set()
+
+    async def _sweep(self, *, up_to: dict[str, int] | None, older_than_s: float | None) -> int:
+        """Locate stored reports that were never located, oldest first, batch by batch."""
+        total = 0
+        while True:
+            try:
+                batch = await self._with_database(self._reports.unlocated, up_to=up_to, older_than_s=older_than_s,
+                                                  limit=self._batch_max)
+            except asyncio.CancelledError:
+                raise
+            except Exception:
+                log.exception("looking for unlocated reports failed")
+                return total
+            if not batch or not await self._process(batch):
+                return total
+            total += len(batch)
+            self.recovered_total += len(batch)
+
+    async def _process(self, batch: list[Report]) -> bool:
+        """Locate, store and publish ``batch``; False when its fixes could not be stored."""
+        try:
+            result = await asyncio.to_thread(self.engine.locate, batch)
+        except asyncio.CancelledError:
+            raise
+        except Exception:
+            log.exception("locating a batch of %d reports failed; they are marked located without a fix", len(batch))
+            result = LocateResult(reasons=["engine_error"] * len(batch))
+        try:
+            stored = await self._with_database(self._reports.store, batch, result)
+        except asyncio.CancelledError:
+            raise
+        except Exception:
+            log.exception("storing the fixes of %d reports failed; the sweep will locate them again", len(batch))
+            return False
+        self.reports_total += len(batch)
+        self.fixes_total += len(stored.fixes)
+        try:
+            await self._publish([f.to_dict() for f in stored.fixes], [e.to_dict() for e in stored.events])
+        except asyncio.CancelledError:
+            raise
+        except Exception:  # the fixes are stored; a broker hiccup must not stop locating
+            log.exception("publishing %d fixes failed", len(stored.fixes))
+        return True
+
+    async def _with_database(self, work, *args, **kwargs):
+        """``work`` in a thread, retried with backoff while the database is unavailable."""
+        delay_s = 0.25
+        while True:
+            try:
+                result = await asyncio.to_thread(work, *args, **kwargs)
+            except self._unavailable as error:
+                if self.stalled_since is None:
+                    self.stalled_since = time.monotonic()
+                    log.warning("locator waiting for the database (%s); nothing is lost meanwhile", error)
+                await asyncio.sleep(delay_s)
+                delay_s = min(delay_s * 2, 5.0)
+                continue
+            if self.stalled_since is not None:
+                log.warning("locator resumed after %.1f s", time.monotonic() - self.stalled_since)
+                self.stalled_since = None
+            return result

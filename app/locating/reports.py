@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import ClassVar
 
 
 @dataclass(frozen=True, slots=True)
@@ -23,6 +24,12 @@ class UwbReport:
     tag_id: str
     timestamp_s: float
     ranges: tuple[RangeReading, ...]
+    kind: ClassVar[str] = "uwb"
+    # The stored report's row id (None outside the server, as in ``locus eval``).
+    id: int | None = None
+
+    def with_id(self, report_id: int) -> UwbReport:
+        return replace(self, id=report_id)
 
 
 @dataclass(frozen=True, slots=True)
@@ -33,6 +40,11 @@ class WifiScanReport:
     tag_id: str
     timestamp_s: float
     rss_dbm: dict[str, float]
+    kind: ClassVar[str] = "wifi"
+    id: int | None = None
+
+    def with_id(self, report_id: int) -> WifiScanReport:
+        return replace(self, id=report_id)
 
 
 Report = UwbReport | WifiScanReport

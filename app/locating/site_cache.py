@@ -12,7 +12,7 @@ import time
 
 from app.deployment import repository as deployment_repository
 from app.locating.site_model import SiteModel
-from app.storage.db import Database
+from app.storage.db import Database, DatabaseUnavailable
 from app.survey import repository as survey_repository
 
 
@@ -31,25 +31,36 @@ class SiteCache:
             return cached[0]
         with self._lock:
             cached = self._models.get(site_id)
-            with self._db.sessions() as session:
-                version = deployment_repository.site_version(session, site_id)
-                if version is None:
-                    self._models.pop(site_id, None)
-                    return None
-                if cached is not None and cached[0].version == version:
-                    self._models[site_id] = (cached[0], now)
-                    return cached[0]
-                site = deployment_repository.get_site(session, site_id)
-                doc = deployment_repository.load_document(session, site)
-                wifi = survey_repository.wifi_fingerprints(session, site_id)
-                uwb = survey_repository.uwb_fingerprints(session, site_id)
-                own = deployment_repository.site_settings(session, site_id)
-            model = SiteModel.build(
-                doc, version=version, wifi_fingerprints=wifi, uwb_fingerprints=uwb,
-                wifi_neighbors=self._wifi_neighbors, method=own["method"], nlos_classifier=own["nlos_classifier"],
-            )
-            self._models[site_id] = (model, now)
-            return model
+            try:
+                loaded = self._load(site_id, cached)
+            except DatabaseUnavailable:
+                if cached is None:
+                    raise
+                # Locating on the model we have beats not locating: edits made meanwhile are
+                # picked up once the database answers again.
+                return cached[0]
+            if loaded is None:
+                self._models.pop(site_id, None)
+                return None
+            self._models[site_id] = (loaded, now)
+            return loaded
+
+    def _load(self, site_id: str, cached) -> SiteModel | None:
+        with self._db.unit_of_work() as session:
+            version = deployment_repository.site_version(session, site_id)
+            if version is None:
+                return None
+            if cached is not None and cached[0].version == version:
+                return cached[0]
+            site = deployment_repository.get_site(session, site_id)
+            doc = deployment_repository.load_document(session, site)
+            wifi = survey_repository.wifi_fingerprints(session, site_id)
+            uwb = survey_repository.uwb_fingerprints(session, site_id)
+            own = deployment_repository.site_settings(session, site_id)
+        return SiteModel.build(
+            doc, version=version, wifi_fingerprints=wifi, uwb_fingerprints=uwb,
+            wifi_neighbors=self._wifi_neighbors, method=own["method"], nlos_classifier=own["nlos_classifier"],
+        )
 
     def invalidate(self, site_id: str | None = None) -> None:
         with self._lock:

@@ -2,49 +2,87 @@
 
 from __future__ import annotations
 
+import json
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Request, Response
-from pydantic import BaseModel
+from fastapi import APIRouter, Path, Query, Request, Response
+from pydantic import BaseModel, Field
 
+from app.auth.dependencies import ReadKey
 from app.dependencies import SessionDep
+from app.deployment.schemas import ENTITY_ID_PATTERN
 from app.deployment.service import require_site
+from app.openapi import errors_for
 from app.positions import repository, service
 
 router = APIRouter(prefix="/api/v1", tags=["positions"])
+EntityPath = Annotated[str, Path(pattern=ENTITY_ID_PATTERN, max_length=64)]
+READ = errors_for(401, 403, 404, 422, 503)
+
+
+class Position(BaseModel):
+    """A fix (CONTRACT §4)."""
+
+    tag_id: str
+    site_id: str
+    floor: str | None
+    x_m: float
+    y_m: float
+    z_m: float
+    accuracy_m: float | None = Field(description="1-sigma horizontal radius the estimator believes, metres.")
+    method: str
+    anchors_used: list[str]
+    nlos_anchors: list[str]
+    zone_id: str | None
+    timestamp: float
+    computed_at: float
+    quality: dict | None = Field(default=None, description="With quality=true: covariance_m2, gdop, residual_rms_m, "
+                                                           "tracking flags.")
 
 
 class PositionsPage(BaseModel):
-    positions: list[dict]
+    positions: list[Position]
     next_cursor: str | None = None
 
 
-@router.get("/tags/{tag_id}/position")
-def latest_position(tag_id: str, session: SessionDep) -> dict:
+@router.get("/tags/{tag_id}/position", response_model=Position, response_model_exclude_unset=True, responses=READ)
+def latest_position(tag_id: EntityPath, session: SessionDep, principal: ReadKey):
     """The tag's newest fix (CONTRACT §4 shape)."""
-    return service.latest(session, tag_id)
+    fix = service.latest(session, tag_id)
+    principal.require_site(fix["site_id"], field="tag_id")
+    return fix
 
 
-@router.get("/sites/{site_id}/positions/latest", response_model=PositionsPage)
-def latest_positions(site_id: str, session: SessionDep):
+@router.get("/sites/{site_id}/positions/latest", response_model=PositionsPage, response_model_exclude_unset=True,
+            responses=READ)
+def latest_positions(site_id: EntityPath, session: SessionDep, principal: ReadKey):
     require_site(session, site_id)
     return PositionsPage(positions=repository.latest_for_site(session, site_id))
 
 
-@router.get("/positions", response_model=PositionsPage, responses={200: {"content": {"text/csv": {}}}})
+@router.get("/positions", response_model=PositionsPage, responses={
+    200: {"content": {"text/csv": {"schema": {"type": "string"}}}, "description": "A page of history.",
+          "headers": {"X-Next-Cursor": {"description": "The next page's cursor, when there is one.",
+                                        "schema": {"type": "string"}}}},
+    **READ})
 def positions(
     request: Request,
     session: SessionDep,
-    tag_id: str | None = None,
-    site_id: str | None = None,
-    from_: Annotated[str | None, Query(alias="from", description="epoch seconds or ISO 8601")] = None,
-    to: Annotated[str | None, Query(description="epoch seconds or ISO 8601")] = None,
+    principal: ReadKey,
+    tag_id: Annotated[str | None, Query(pattern=ENTITY_ID_PATTERN, max_length=64)] = None,
+    site_id: Annotated[str | None, Query(pattern=ENTITY_ID_PATTERN, max_length=64)] = None,
+    from_: Annotated[str | None, Query(alias="from", max_length=64, description="epoch seconds or ISO 8601")] = None,
+    to: Annotated[str | None, Query(max_length=64, description="epoch seconds or ISO 8601")] = None,
     limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
-    cursor: str | None = None,
+    cursor: Annotated[str | None, Query(max_length=200)] = None,
     quality: Annotated[bool, Query(description="add each fix's covariance_m2, GDOP, residual RMS")] = False,
 ):
     """History, oldest first. ``next_cursor`` (also the ``X-Next-Cursor`` header) fetches the
-    next page; ``Accept: text/csv`` returns CSV; ``quality=true`` adds a ``quality`` object."""
+    next page; ``Accept: text/csv`` returns CSV; ``quality=true`` adds a ``quality`` object.
+    A key bound to one site reads that site's history only."""
+    if principal.site_id is not None:
+        principal.require_site(site_id if site_id is not None else principal.site_id)
+        site_id = principal.site_id
     page, next_cursor = service.history_page(
         session, tag_id=tag_id, site_id=site_id, start=from_, end=to, cursor=cursor, limit=limit,
         with_quality=quality,
@@ -52,5 +90,5 @@ def positions(
     headers = {"X-Next-Cursor": next_cursor} if next_cursor else {}
     if "text/csv" in request.headers.get("accept", ""):
         return Response(service.to_csv(page), media_type="text/csv", headers=headers)
-    return Response(PositionsPage(positions=page, next_cursor=next_cursor).model_dump_json(),
-                    media_type="application/json", headers=headers)
+    return Response(json.dumps({"positions": page, "next_cursor": next_cursor}), media_type="application/json",
+                    headers=headers)

@@ -13,21 +13,24 @@ from app.storage.models import LatestPosition, Position
 from app.storage.types import epoch_to_datetime
 
 
-def insert_fixes(session: Session, fixes: list[Fix]) -> None:
-    """Append ``fixes`` to the history and move each tag's latest fix forward (never back)."""
+def insert_fixes(session: Session, fixes: list[Fix], reports: list[tuple[str, int] | None] | None = None) -> None:
+    """Append ``fixes`` to the history and move each tag's latest fix forward (never back).
+    ``reports``: each fix's report as (kind, id), parallel to ``fixes``."""
     if not fixes:
         return
+    reports = reports or [None] * len(fixes)
     session.execute(
         Position.__table__.insert(),
         [
             {
                 "site_id": f.site_id, "tag_id": f.tag_id, "floor_id": f.floor,
+                "report_kind": ref[0] if ref else None, "report_id": ref[1] if ref else None,
                 "x_m": f.x_m, "y_m": f.y_m, "z_m": f.z_m, "accuracy_m": f.accuracy_m,
                 "method": f.method, "anchors_used": f.anchors_used, "nlos_anchors": f.nlos_anchors,
                 "zone_id": f.zone_id, "timestamp": epoch_to_datetime(f.timestamp),
                 "computed_at": epoch_to_datetime(f.computed_at), "quality": f.quality,
             }
-            for f in fixes
+            for f, ref in zip(fixes, reports)
         ],
     )
     newest: dict[str, Fix] = {}

@@ -5,12 +5,14 @@ from __future__ import annotations
 import base64
 import csv
 import io
+import json
+import math
 from datetime import datetime
 
 from sqlalchemy.orm import Session
 
 from app.errors import LocusError, NotFound
-from app.ingestion.schemas import to_epoch_s
+from app.ingestion.schemas import MAX_EPOCH_S, to_epoch_s
 from app.positions import repository
 from app.storage.models import Position
 from app.storage.types import datetime_to_epoch, epoch_to_datetime
@@ -45,12 +47,20 @@ def encode_cursor(row: Position) -> str:
     return base64.urlsafe_b64encode(raw).decode().rstrip("=")
 
 
+MAX_ROW_ID = 2**63 - 1
+
+
 def decode_cursor(cursor: str) -> tuple[datetime, int]:
+    """The (timestamp, row id) a cursor of :func:`encode_cursor` holds; anything else (a time
+    out of range, an id past 64 bits) is a 422 naming ``cursor``."""
     try:
         raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode()
         ts, row_id = raw.rsplit(":", 1)
-        return epoch_to_datetime(float(ts)), int(row_id)
-    except (ValueError, UnicodeDecodeError):
+        timestamp_s, row = float(ts), int(row_id)
+        if not (math.isfinite(timestamp_s) and 0 <= timestamp_s <= MAX_EPOCH_S and 0 <= row <= MAX_ROW_ID):
+            raise ValueError("out of range")
+        return epoch_to_datetime(timestamp_s), row
+    except (ValueError, UnicodeDecodeError, OverflowError, OSError):
         raise LocusError("not a cursor this server issued", field="cursor") from None
 
 
@@ -58,7 +68,10 @@ def _time(value: str | None, field: str) -> datetime | None:
     if value is None or value == "":
         return None
     try:
-        return epoch_to_datetime(to_epoch_s(float(value) if _is_number(value) else value, now_s=0.0))
+        epoch_s = to_epoch_s(float(value) if _is_number(value) else value, now_s=0.0)
+        if not (math.isfinite(epoch_s) and 0 <= epoch_s <= MAX_EPOCH_S):
+            raise ValueError(f"{value!r} is outside 1970..2200 (epoch seconds or ISO 8601 expected)")
+        return epoch_to_datetime(epoch_s)
     except (ValueError, OverflowError, OSError) as exc:
         raise LocusError(str(exc), field=field) from None
 
@@ -82,9 +95,14 @@ def history_page(session: Session, *, tag_id, site_id, start, end, cursor, limit
 
 
 def to_csv(positions: list[dict]) -> str:
+    """One row per fix; with quality, a ``quality`` column holds each fix's quality as JSON."""
+    with_quality = any("quality" in p for p in positions)
     out = io.StringIO()
-    writer = csv.DictWriter(out, fieldnames=CSV_COLUMNS, lineterminator="\n")
+    writer = csv.DictWriter(out, fieldnames=CSV_COLUMNS + (["quality"] if with_quality else []), lineterminator="\n")
     writer.writeheader()
     for p in positions:
-        writer.writerow({**p, "anchors_used": ";".join(p["anchors_used"]), "nlos_anchors": ";".join(p["nlos_anchors"])})
+        row = {**p, "anchors_used": ";".join(p["anchors_used"]), "nlos_anchors": ";".join(p["nlos_anchors"])}
+        if with_quality:
+            row["quality"] = json.dumps(p.get("quality") or {}, separators=(",", ":"))
+        writer.writerow(row)
     return out.getvalue()

@@ -12,6 +12,7 @@ from datetime import datetime, timezone
 
 from sqlalchemy import (
     JSON,
+    BigInteger,
     Float,
     ForeignKey,
     ForeignKeyConstraint,
@@ -21,6 +22,7 @@ from sqlalchemy import (
     MetaData,
     String,
     UniqueConstraint,
+    text,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
@@ -37,6 +39,12 @@ NAMING_CONVENTION = {
 
 def utcnow() -> datetime:
     return datetime.now(timezone.utc)
+
+
+# 64-bit keys and counters on PostgreSQL (a busy site passes 2^31 fixes within months; gateway
+# sequence numbers are 64-bit); SQLite's INTEGER is 64-bit already and must stay INTEGER for
+# its row ids to autoincrement.
+BigId = BigInteger().with_variant(Integer(), "sqlite")
 
 
 class Base(DeclarativeBase):
@@ -191,6 +199,13 @@ class UwbFingerprint(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
+def _unlocated_index(table: str) -> Index:
+    """Reports still waiting for the locator: a small partial index, so the recovery sweep
+    never scans the history."""
+    where = text("located_at IS NULL")
+    return Index(f"ix_{table}_unlocated", "id", postgresql_where=where, sqlite_where=where)
+
+
 class UwbMeasurement(Base):
     """One UWB report as received: its ranges with diagnostics, or a FAUL distance vector."""
 
@@ -198,29 +213,34 @@ class UwbMeasurement(Base):
     __table_args__ = (
         UniqueConstraint("gateway_id", "seq"),
         Index("ix_uwb_measurements_tag_time", "tag_id", "timestamp"),
+        _unlocated_index("uwb_measurements"),
     )
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
     site_id: Mapped[str] = mapped_column(String(64), _site_fk())
     tag_id: Mapped[str] = mapped_column(String(64))
     timestamp: Mapped[datetime]
     received_at: Mapped[datetime] = mapped_column(default=utcnow)
     gateway_id: Mapped[str | None] = mapped_column(String(64))
-    seq: Mapped[int | None] = mapped_column(Integer)
+    seq: Mapped[int | None] = mapped_column(BigInteger)
     ranges: Mapped[list | None] = mapped_column(JSON)
     distances_m: Mapped[list | None] = mapped_column(JSON)
+    # Set in the transaction that stores the report's fix (or finds it gives none): a report
+    # acknowledged but never located (a crash, an outage) is one with located_at NULL.
+    located_at: Mapped[datetime | None] = mapped_column()
 
 
 class WifiScan(Base):
     __tablename__ = "wifi_scans"
-    __table_args__ = (Index("ix_wifi_scans_tag_time", "tag_id", "timestamp"),)
+    __table_args__ = (Index("ix_wifi_scans_tag_time", "tag_id", "timestamp"), _unlocated_index("wifi_scans"))
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
     site_id: Mapped[str] = mapped_column(String(64), _site_fk())
     tag_id: Mapped[str] = mapped_column(String(64))
     timestamp: Mapped[datetime]
     received_at: Mapped[datetime] = mapped_column(default=utcnow)
     rss: Mapped[dict] = mapped_column(JSON)
+    located_at: Mapped[datetime | None] = mapped_column()
 
 
 class Position(Base):
@@ -230,9 +250,12 @@ class Position(Base):
         Index("ix_positions_site_time", "site_id", "timestamp", "id"),
     )
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
     site_id: Mapped[str] = mapped_column(String(64), _site_fk())
     tag_id: Mapped[str] = mapped_column(String(64))
+    # The report this fix was computed from ("uwb": uwb_measurements.id, "wifi": wifi_scans.id).
+    report_kind: Mapped[str | None] = mapped_column(String(8))
+    report_id: Mapped[int | None] = mapped_column(BigInteger)
     floor_id: Mapped[str | None] = mapped_column(String(64))
     x_m: Mapped[float] = mapped_column(Float)
     y_m: Mapped[float] = mapped_column(Float)
@@ -257,3 +280,23 @@ class LatestPosition(Base):
     site_id: Mapped[str] = mapped_column(String(64), _site_fk())
     timestamp: Mapped[datetime]
     fix: Mapped[dict] = mapped_column(JSON)
+
+
+class ApiKey(Base):
+    """A key for the API (CONTRACT §7). Only the SHA-256 of the secret is kept: the secret is
+    32 random bytes, so a fast hash is as strong as a slow one and costs nothing per request."""
+
+    __tablename__ = "api_keys"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    name: Mapped[str] = mapped_column(String(64), unique=True)
+    scope: Mapped[str] = mapped_column(String(16))
+    # None: every site; else the one site the key works on (no foreign key: a key may be made
+    # before its site, and outlives a deleted one harmlessly).
+    site_id: Mapped[str | None] = mapped_column(String(64))
+    secret_sha256: Mapped[str] = mapped_column(String(64), unique=True)
+    # The secret's first characters, to tell keys apart in listings.
+    prefix: Mapped[str] = mapped_column(String(16))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    last_used_at: Mapped[datetime | None] = mapped_column()
+    revoked_at: Mapped[datetime | None] = mapped_column()

@@ -27,6 +27,9 @@ class LocalBus:
     async def publish(self, positions: list[dict], events: list[dict]) -> None:
         self.hub.publish(positions, events)
 
+    async def problem(self) -> str | None:
+        return None
+
     async def close(self) -> None:
         return None
 
@@ -64,6 +67,14 @@ class RedisBus:
 
     async def publish(self, positions: list[dict], events: list[dict]) -> None:
         await self._redis.publish(self.channel, json.dumps({"positions": positions, "events": events}))
+
+    async def problem(self) -> str | None:
+        """Why Redis is not usable now, or None."""
+        try:
+            await asyncio.wait_for(self._redis.ping(), timeout=2.0)
+        except Exception as error:
+            return f"redis: {type(error).__name__}: {error}"[:200]
+        return None
 
     async def close(self) -> None:
         if self._task is not None:

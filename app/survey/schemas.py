@@ -14,7 +14,7 @@ Rss = Annotated[float, Field(allow_inf_nan=False, ge=-120.0, le=0.0)]
 
 class _Line(BaseModel):
     # Survey lines come from replay files, which carry scoring extras; those are ignored.
-    model_config = ConfigDict(extra="ignore")
+    model_config = ConfigDict(extra="ignore", strict=True)
 
     tag_id: EntityId | None = None
     site_id: EntityId | None = None

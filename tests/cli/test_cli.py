@@ -13,7 +13,7 @@ import pytest
 from app.cli import main
 from app.simulation.scenarios import write_scenario
 from tests.conftest import free_port
-from tests.factories import square_room_deployment
+from tests.factories import png_floorplan, square_room_deployment
 
 CONTRACT_KEYS = {"n", "n_fixed", "mde_m", "rmse_m", "p50_m", "p75_m", "p95_m", "max_m", "floor_hit_rate",
                  "zone_hit_rate", "by_method"}
@@ -23,7 +23,7 @@ def test_deploy_import_export_round_trip(tmp_path, capsys):
     url = f"sqlite:///{tmp_path / 'cli.db'}"
     doc = square_room_deployment("cli-site")
     doc["floors"][0]["floorplan"]["image"] = "plan.png"
-    (tmp_path / "plan.png").write_bytes(b"\x89PNG\r\n\x1a\nfake")
+    (tmp_path / "plan.png").write_bytes(png_floorplan(30, 20))
     path = tmp_path / "d.json"
     path.write_text(json.dumps(doc))
     assert main(["deploy", "import", str(path), "--database-url", url]) == 0
@@ -35,6 +35,33 @@ def test_deploy_import_export_round_trip(tmp_path, capsys):
     exported = json.loads(out.read_text())
     assert exported["floors"][0]["floorplan"]["image"] == "plan.png"
     assert {a["id"] for a in exported["anchors"]} == {"A1", "A2", "A3", "A4"}
+
+
+@pytest.mark.parametrize(("image", "words"), [
+    ("../secret.png", "relative to the deployment file"),
+    ("/etc/passwd", "relative to the deployment file"),
+    ("link.png", "outside the deployment file's folder"),
+    ("fake.png", "not a valid image/png image"),
+    ("drawing.svg", "not a PNG, JPEG or WebP"),
+])
+def test_deploy_import_reads_only_images_beside_the_file(tmp_path, capsys, image, words):
+    """`floorplan.image` may name only a PNG, JPEG or WebP in the deployment file's folder: a
+    path out of it (``..``, absolute, a symbolic link) would let a file serve any file."""
+    folder = tmp_path / "deploy"
+    folder.mkdir()
+    (tmp_path / "secret.png").write_bytes(png_floorplan(8, 8))
+    (folder / "link.png").symlink_to(tmp_path / "secret.png")
+    (folder / "fake.png").write_bytes(b"\x89PNG\r\n\x1a\nfake")
+    (folder / "drawing.svg").write_text("<svg xmlns='http://www.w3.org/2000/svg'><script>alert(1)</script></svg>")
+    doc = square_room_deployment("cli-img")
+    doc["floors"][0]["floorplan"]["image"] = image
+    path = folder / "d.json"
+    path.write_text(json.dumps(doc))
+    url = f"sqlite:///{tmp_path / 'img.db'}"
+    assert main(["deploy", "import", str(path), "--database-url", url]) == 2
+    err = capsys.readouterr().err
+    assert "floors[0].floorplan.image" in err and words in err
+    assert main(["deploy", "export", "cli-img", "--database-url", url]) == 2  # nothing was stored
 
 
 def test_deploy_import_names_the_problem(tmp_path, capsys):

@@ -7,12 +7,11 @@ have one.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import shutil
-import struct
 import time
-import zlib
 from pathlib import Path
 
 import httpx
@@ -27,6 +26,8 @@ if not os.environ.get("CI"):
     pytest.importorskip("playwright.sync_api")
 
 from playwright.sync_api import Browser, Page, expect, sync_playwright  # noqa: E402
+
+from tests.factories import png_floorplan  # noqa: E402
 
 SITE_ID = "dash-test"
 TAG_WEST = "dash-t1"
@@ -82,22 +83,6 @@ LAUNCH_ARGS = [
 ]
 
 
-def png_floorplan(width_px: int, height_px: int) -> bytes:
-    """A plain PNG: off-white with a dark frame and a dark wall down the middle."""
-    rows = []
-    for y in range(height_px):
-        row = bytearray(b"\x00")  # filter type: none
-        for x in range(width_px):
-            dark = x < 3 or y < 3 or x >= width_px - 3 or y >= height_px - 3 or abs(x - width_px // 2) < 2
-            row += b"\x30\x30\x30" if dark else b"\xf4\xf1\xea"
-        rows.append(bytes(row))
-
-    def chunk(kind: bytes, body: bytes) -> bytes:
-        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
-
-    header = struct.pack(">IIBBBBB", width_px, height_px, 8, 2, 0, 0, 0)
-    pixels = zlib.compress(b"".join(rows))
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", pixels) + chunk(b"IEND", b"")
 
 
 def uwb_report(tag_id: str, x_m: float, y_m: float, timestamp: float) -> dict:
@@ -116,13 +101,24 @@ def uwb_reports(tag_id: str, x_m: float, y_m: float, *, count: int = 5) -> list[
     return [uwb_report(tag_id, x_m, y_m, now - 0.1 * (count - 1 - i)) for i in range(count)]
 
 
+# The server's admin key, as the API calls of these tests send it (set by `_auth`).
+AUTH: dict[str, str] = {}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _auth(live_server):
+    AUTH.update(live_server.headers)
+    yield
+    AUTH.clear()
+
+
 def put_deployment(base_url: str, site_id: str, document: dict) -> None:
-    response = httpx.put(f"{base_url}/api/v1/sites/{site_id}/deployment", json=document, timeout=10)
+    response = httpx.put(f"{base_url}/api/v1/sites/{site_id}/deployment", json=document, timeout=10, headers=AUTH)
     assert response.status_code in (200, 201, 204), response.text
 
 
 def post_uwb(base_url: str, reports: list[dict]) -> None:
-    response = httpx.post(f"{base_url}/api/v1/measurements/uwb", json=reports, timeout=10)
+    response = httpx.post(f"{base_url}/api/v1/measurements/uwb", json=reports, timeout=10, headers=AUTH)
     assert response.status_code == 202, response.text
 
 
@@ -176,9 +172,16 @@ def page_errors() -> list[str]:
     return []
 
 
+def signed_in(context, key: str | None) -> None:
+    """Open pages of ``context`` as a user who has signed in with ``key`` already."""
+    if key:
+        context.add_init_script(f"sessionStorage.setItem('locus.key', {json.dumps(key)})")
+
+
 @pytest.fixture
-def page(browser: Browser, page_errors: list[str]):
+def page(browser: Browser, page_errors: list[str], live_server):
     context = browser.new_context(viewport={"width": 1440, "height": 900})
+    signed_in(context, live_server.admin_key)
     page = context.new_page()
     page.on("pageerror", lambda error: page_errors.append(str(error)))
     yield page
@@ -324,7 +327,7 @@ def test_floorplan_image_is_drawn_when_the_floor_has_one(
     response = httpx.put(
         f"{base_url}/api/v1/sites/{site_id}/floors/p0/floorplan",
         content=png_floorplan(320, 120),
-        headers={"Content-Type": "image/png"},
+        headers={"Content-Type": "image/png", **AUTH},
         timeout=10,
     )
     assert response.status_code in (200, 201, 204), response.text
@@ -381,3 +384,43 @@ def test_a_crowd_of_tags_lands_in_state_and_the_list(
     expect(page.get_by_test_id("tag-row")).to_have_count(n_tags, timeout=WAIT_MS)
     expect(page.get_by_test_id("tag-count")).to_have_text(str(n_tags))
     assert page_errors == []
+
+
+def test_sign_in_asks_for_a_key_and_keeps_it_for_the_tab(
+    browser: Browser, live_server, deployed: str, screenshot_dir: Path
+) -> None:
+    """On a server that needs keys, the page asks for one, says when it is refused, and once
+    given a read key shows the live map; the key lives in this tab's session storage only."""
+    errors: list[str] = []
+    context = browser.new_context(viewport={"width": 1440, "height": 900})
+    page = context.new_page()
+    page.on("pageerror", lambda error: errors.append(str(error)))
+    page.goto(f"{deployed}/?site={SITE_ID}")
+    form = page.get_by_test_id("sign-in")
+    expect(form).to_be_visible(timeout=WAIT_MS)
+    expect(page.get_by_test_id("connection-status")).to_contain_text("Sign in")
+    page.screenshot(path=str(screenshot_dir / "dashboard-sign-in.png"))
+
+    page.get_by_label("API key").fill("locus_not-a-real-key")
+    page.get_by_test_id("sign-in-submit").click()
+    expect(page.get_by_test_id("sign-in-error")).to_contain_text("refused", timeout=WAIT_MS)
+
+    read_key = live_server.key("read")
+    page.get_by_label("API key").fill(read_key)
+    page.keyboard.press("Enter")
+    expect(form).to_be_hidden(timeout=WAIT_MS)
+    status = page.get_by_test_id("connection-status")
+    expect(status).to_have_attribute("data-state", "connected", timeout=WAIT_MS)
+    post_uwb(deployed, uwb_reports(TAG_WEST, 2.0, 1.5))
+    wait_for_tag_near(page, TAG_WEST, 2.0, 1.5)
+    assert page.evaluate("sessionStorage.getItem('locus.key')") == read_key
+    assert page.evaluate("localStorage.length") == 0  # nothing outlives the tab
+
+    page.reload()  # still signed in within the tab
+    expect(status).to_have_attribute("data-state", "connected", timeout=WAIT_MS)
+    expect(form).to_be_hidden()
+    page.get_by_test_id("sign-out").click()
+    expect(form).to_be_visible(timeout=WAIT_MS)
+    assert page.evaluate("sessionStorage.getItem('locus.key')") is None
+    assert errors == []
+    context.close()

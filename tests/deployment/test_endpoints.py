@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import copy
 
-from tests.factories import square_room_deployment
+from tests.factories import png_floorplan, square_room_deployment
 
 
 def put(client, doc):
@@ -130,7 +130,7 @@ def test_floorplan_upload_and_download(client, site_id):
     assert put(client, square_room_deployment(site_id)).status_code == 200
     url = f"/api/v1/sites/{site_id}/floors/f0/floorplan"
     assert client.get(url).status_code == 404
-    png = b"\x89PNG\r\n\x1a\n" + b"0" * 64
+    png = png_floorplan(40, 20)
     assert client.put(url, content=png, headers={"content-type": "image/png"}).status_code == 204
     got = client.get(url)
     assert got.status_code == 200 and got.content == png and got.headers["content-type"] == "image/png"
@@ -148,7 +148,7 @@ def test_floorplan_needs_a_size(client, site_id):
     doc["anchors"] = doc["anchors"][:0]
     doc["zones"] = []
     assert put(client, doc).status_code == 200
-    r = client.put(f"/api/v1/sites/{site_id}/floors/f0/floorplan", content=b"\x89PNG",
+    r = client.put(f"/api/v1/sites/{site_id}/floors/f0/floorplan", content=png_floorplan(4, 4),
                    headers={"content-type": "image/png"})
     assert r.status_code == 422 and "width_m" in r.json()["detail"]
 

@@ -103,8 +103,10 @@ def test_nan_and_infinity_are_refused(client, doc, value):
 
 
 def test_malformed_json_and_empty_bodies(client):
-    assert client.post("/api/v1/measurements/uwb", content=b"{not json").status_code == 400
-    assert client.post("/api/v1/measurements/uwb", content=b"").status_code == 422
+    json_type = {"content-type": "application/json"}
+    assert client.post("/api/v1/measurements/uwb", content=b"{not json", headers=json_type).status_code == 400
+    assert client.post("/api/v1/measurements/uwb", content=b"", headers=json_type).status_code == 422
+    assert client.post("/api/v1/measurements/uwb", content=b"{not json").status_code == 415
     r = client.post("/api/v1/measurements/uwb", json=[])
     assert r.status_code == 422 and "empty" in r.json()["detail"]
 

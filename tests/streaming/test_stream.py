@@ -36,7 +36,8 @@ def test_posted_reports_arrive_over_the_websocket(client, live_server, site_id):
     client.put(f"/api/v1/sites/{site_id}/deployment", json=doc)
     tag = f"{site_id}-ws"
     with connect(f"{live_server.ws_url}/api/v1/stream?site_id={site_id}") as ws, \
-         connect(f"{live_server.ws_url}/api/v1/stream?site_id=elsewhere") as other:
+         connect(f"{live_server.ws_url}/api/v1/stream?site_id=elsewhere&token={live_server.admin_key}") as other:
+        ws.send(json.dumps({"type": "auth", "token": live_server.admin_key}))  # the key as a first message
         assert json.loads(ws.recv(timeout=5))["type"] == "hello"
         assert json.loads(other.recv(timeout=5))["type"] == "hello"
         body = [uwb_report(doc, tag, 2.0 + 0.5 * i, 5.0, timestamp=50.0 + i) for i in range(12)]
@@ -58,7 +59,7 @@ def test_zone_events_and_tag_filter(client, live_server, site_id):
     doc = square_room_deployment(site_id)
     client.put(f"/api/v1/sites/{site_id}/deployment", json=doc)
     tag = f"{site_id}-z"
-    with connect(f"{live_server.ws_url}/api/v1/stream?tag_id={tag}") as ws:
+    with connect(f"{live_server.ws_url}/api/v1/stream?tag_id={tag}&token={live_server.admin_key}") as ws:
         ws.recv(timeout=5)
         body = [uwb_report(doc, f"{site_id}-other", 8.0, 8.0, timestamp=1.0),
                 uwb_report(doc, tag, 2.0, 5.0, timestamp=1.0),
@@ -87,9 +88,9 @@ def test_redis_fans_out_between_workers(postgres_schema_url):
     try:
         site = f"redis-{int(time.time() * 1000)}"
         doc = square_room_deployment(site)
-        with httpx.Client(base_url=a[2].base_url) as ca:
+        with httpx.Client(base_url=a[2].base_url, headers=a[2].headers) as ca:
             assert ca.put(f"/api/v1/sites/{site}/deployment", json=doc).status_code == 200
-            with connect(f"{b[2].ws_url}/api/v1/stream?site_id={site}") as ws:
+            with connect(f"{b[2].ws_url}/api/v1/stream?site_id={site}&token={b[2].admin_key}") as ws:
                 ws.recv(timeout=5)
                 ca.post("/api/v1/measurements/uwb", json=uwb_report(doc, f"{site}-t", 4.0, 4.0, timestamp=9.0))
                 frames = receive_until(ws, lambda fs: len(positions_of(fs)) >= 1)

@@ -85,7 +85,7 @@ def test_a_server_with_window_svms_locates_as_locus_eval_does(database_url, site
     settings = {"method": "filtered_lss", "nlos_classifier": "window_svm"}
     server, thread, live = start_server(database_url, **settings)
     try:
-        with httpx.Client(base_url=live.base_url, timeout=30) as c:
+        with httpx.Client(base_url=live.base_url, timeout=30, headers=live.headers) as c:
             assert c.put(f"/api/v1/sites/{site_id}/deployment", json=doc).status_code == 200
             r = post_lines(c, site_id, train)
             assert r.status_code == 200, r.text

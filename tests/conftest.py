@@ -171,3 +171,56 @@ def services_loop(live_server: LiveServer):
 @pytest.fixture(scope="session")
 def datasets_dir() -> Path:
     return DATASETS_DIR
+
+
+class ServerProcess:
+    """``locus serve`` as its own process (for what a thread cannot show: SIGKILL, real logs).
+
+    Output goes to ``log_path``; ``kill()`` is SIGKILL, with no chance to clean up."""
+
+    def __init__(self, database_url: str, log_path: Path, *, env: dict[str, str] | None = None):
+        self.database_url = database_url
+        self.log_path = log_path
+        self.port = free_port()
+        self.env = {**os.environ, "LOCUS_LOG_LEVEL": "info", **(env or {})}
+        self.process = None
+        self.base_url = f"http://127.0.0.1:{self.port}"
+
+    def start(self, *, timeout_s: float = 60.0) -> ServerProcess:
+        import subprocess
+        import sys
+
+        log = open(self.log_path, "ab")
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "app.cli", "serve", "--port", str(self.port), "--database-url", self.database_url],
+            stdout=log, stderr=subprocess.STDOUT, env=self.env, cwd=REPO_ROOT,
+        )
+        log.close()
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise RuntimeError(f"server exited with {self.process.returncode}: {self.log_path.read_text()[-2000:]}")
+            try:
+                if httpx.get(f"{self.base_url}/api/v1/health", timeout=1).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                time.sleep(0.1)
+        raise RuntimeError("server did not come up")
+
+    def kill(self) -> None:
+        import signal
+
+        self.process.send_signal(signal.SIGKILL)
+        self.process.wait(timeout=30)
+
+    def stop(self) -> None:
+        if self.process is not None and self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(timeout=20)
+            except Exception:
+                self.kill()
+
+    @property
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")

@@ -185,3 +185,38 @@ def test_site_settings_choose_the_nlos_classifier_per_site(client, site_id):
     assert client.get(url).json() == body
     # A PUT replaces the settings: what it leaves out goes back to the server's.
     assert client.put(url, json={"method": "lss"}).json()["effective_nlos_classifier"] == "rule"
+
+
+def test_etag_and_if_match_keep_two_editors_from_losing_an_edit(client, site_id):
+    from concurrent.futures import ThreadPoolExecutor
+
+    assert put(client, square_room_deployment(site_id)).status_code == 200
+    base = f"/api/v1/sites/{site_id}"
+    got = client.get(f"{base}/deployment")
+    etag = got.headers["etag"]
+    assert etag == f'"{client.get(base).json()["version"]}"'
+    assert client.get(f"{base}/anchors/A1").headers["etag"] == etag
+    anchor = client.get(f"{base}/anchors/A1").json()
+
+    # Two operators read the same version and both save: one wins, the other is told.
+    def save(x_m):
+        return client.put(f"{base}/anchors/A1", json={**anchor, "x_m": x_m}, headers={"If-Match": etag})
+
+    with ThreadPoolExecutor(2) as pool:
+        answers = list(pool.map(save, [0.3, 0.4]))
+    assert sorted(a.status_code for a in answers) == [200, 412]
+    winner = next(a for a in answers if a.status_code == 200)
+    loser = next(a for a in answers if a.status_code == 412)
+    assert winner.headers["etag"] != etag and "reload" in loser.json()["detail"]
+    assert loser.json()["errors"][0]["field"] == "if-match"
+    assert client.get(f"{base}/anchors/A1").json()["x_m"] == winner.json()["x_m"]
+
+    fresh = winner.headers["etag"]
+    stale = client.delete(f"{base}/anchors/A2", headers={"If-Match": etag})
+    assert stale.status_code == 412 and client.get(f"{base}/anchors/A2").status_code == 200
+    assert client.put(f"{base}/deployment", json=square_room_deployment(site_id),
+                      headers={"If-Match": '"nonsense"'}).status_code == 412
+    assert client.put(f"{base}/settings", json={"method": "uwb"}, headers={"If-Match": etag}).status_code == 412
+    ok = client.put(f"{base}/settings", json={"method": "uwb"}, headers={"If-Match": fresh})
+    assert ok.status_code == 200 and ok.headers["etag"] != fresh
+    assert client.put(f"{base}/settings", json={"method": "uwb"}, headers={"If-Match": "*"}).status_code == 200

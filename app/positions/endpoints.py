@@ -89,6 +89,6 @@ def positions(
     )
     headers = {"X-Next-Cursor": next_cursor} if next_cursor else {}
     if "text/csv" in request.headers.get("accept", ""):
-        return Response(service.to_csv(page), media_type="text/csv", headers=headers)
+        return Response(service.to_csv(page, with_quality=quality), media_type="text/csv", headers=headers)
     return Response(json.dumps({"positions": page, "next_cursor": next_cursor}), media_type="application/json",
                     headers=headers)

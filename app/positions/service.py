@@ -94,9 +94,8 @@ def history_page(session: Session, *, tag_id, site_id, start, end, cursor, limit
     return [position_dict(r, with_quality=with_quality) for r in rows[:limit]], next_cursor
 
 
-def to_csv(positions: list[dict]) -> str:
+def to_csv(positions: list[dict], *, with_quality: bool = False) -> str:
     """One row per fix; with quality, a ``quality`` column holds each fix's quality as JSON."""
-    with_quality = any("quality" in p for p in positions)
     out = io.StringIO()
     writer = csv.DictWriter(out, fieldnames=CSV_COLUMNS + (["quality"] if with_quality else []), lineterminator="\n")
     writer.writeheader()

@@ -62,6 +62,9 @@ def main() -> None:
     url_db = args.database_url or f"sqlite:///{tmp}/bench.db"
     port = free_port()
     env = {**os.environ, "LOCUS_DATABASE_URL": url_db, "LOCUS_LOG_LEVEL": "warning"}
+    # As deployed: keys on, an admin key for the bench's own requests.
+    key = subprocess.run([sys.executable, "-m", "app.cli", "auth", "create-key", "--name", f"bench-{port}",
+                          "--scope", "admin"], env=env, capture_output=True, text=True, check=True).stdout.strip()
     server = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(port)], env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     base = f"http://127.0.0.1:{port}"
@@ -69,9 +72,9 @@ def main() -> None:
         wait_healthy(base)
         site = f"bench-{int(time.time())}"
         doc = square_room_deployment(site)
-        client = httpx.Client(base_url=base, timeout=30)
+        client = httpx.Client(base_url=base, timeout=30, headers={"Authorization": f"Bearer {key}"})
         client.put(f"/api/v1/sites/{site}/deployment", json=doc).raise_for_status()
-        ws = connect(f"ws://127.0.0.1:{port}/api/v1/stream?site_id={site}", max_size=None, legacy=True)
+        ws = connect(f"ws://127.0.0.1:{port}/api/v1/stream?site_id={site}&token={key}", max_size=None, legacy=True)
         ws.recv(timeout=5)
 
         latencies_ms = []

@@ -222,7 +222,7 @@ class UwbMeasurement(Base):
     timestamp: Mapped[datetime]
     received_at: Mapped[datetime] = mapped_column(default=utcnow)
     gateway_id: Mapped[str | None] = mapped_column(String(64))
-    seq: Mapped[int | None] = mapped_column(BigInteger)
+    seq: Mapped[int | None] = mapped_column(BigId)
     ranges: Mapped[list | None] = mapped_column(JSON)
     distances_m: Mapped[list | None] = mapped_column(JSON)
     # Set in the transaction that stores the report's fix (or finds it gives none): a report

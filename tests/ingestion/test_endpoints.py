@@ -143,3 +143,13 @@ def test_too_many_reports_in_one_request(client, doc, live_server):
     report = uwb_report(doc, doc["tags"][0]["id"], 1.0, 1.0, timestamp=time.time())
     r = client.post("/api/v1/measurements/uwb", json=[report] * (limit + 1))
     assert r.status_code == 413
+
+
+def test_sequence_numbers_are_64_bit(client, live_server, doc, site_id):
+    """Gateways count past 2^31; a 32-bit column refused them on PostgreSQL."""
+    tag = f"{site_id}-seq"
+    for seq in (2**31, 2**40, 2**62):
+        report = uwb_report(doc, tag, 2.0, 2.0, timestamp=float(seq % 1000), gateway_id=f"gw-{site_id}", seq=seq)
+        assert client.post("/api/v1/measurements/uwb", json=report).json()["accepted"] == 1
+    again = uwb_report(doc, tag, 2.0, 2.0, timestamp=1.0, gateway_id=f"gw-{site_id}", seq=2**62)
+    assert client.post("/api/v1/measurements/uwb", json=again).json()["duplicates"] == 1

@@ -8,6 +8,7 @@ from typing import Annotated
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, field_validator, model_validator
 
 from app.deployment.schemas import Bssid, EntityId, PlainText
+from app.estimation.ranging import CLOCK_OFFSET_TOLERANCE, twr_distance_m
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 PowerDbm = Annotated[float, Field(allow_inf_nan=False, ge=-200.0, le=30.0)]
@@ -55,14 +56,52 @@ class _Payload(BaseModel):
         return value
 
 
+IntervalS = Annotated[float, Field(allow_inf_nan=False, gt=0.0, le=1.0)]
+
+
+class TwrIn(BaseModel):
+    """A ranging exchange's raw intervals (seed 000 eq. 1, AltDS-TWR), in seconds."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    round1_s: IntervalS = Field(description="initiator: poll sent -> response received")
+    reply1_s: IntervalS = Field(description="responder: poll received -> response sent")
+    round2_s: IntervalS = Field(description="responder: response sent -> final received")
+    reply2_s: IntervalS = Field(description="initiator: response received -> final sent")
+
+    @model_validator(mode="after")
+    def _replies_within_rounds(self):
+        slack = 1.0 + CLOCK_OFFSET_TOLERANCE  # the two radios' clocks differ by a few ppm
+        if not self.reply1_s < self.round1_s * slack:
+            raise ValueError("reply1_s must be shorter than round1_s")
+        if not self.reply2_s < self.round2_s * slack:
+            raise ValueError("reply2_s must be shorter than round2_s")
+        return self
+
+    def distance_m(self) -> float:
+        return float(twr_distance_m(self.round1_s, self.reply1_s, self.round2_s, self.reply2_s))
+
+
 class RangeIn(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True)
 
     anchor_id: EntityId
-    distance_m: Finite = Field(ge=0.0)
+    distance_m: Finite | None = Field(default=None, ge=0.0, description="The range; or give `twr` instead.")
+    twr: TwrIn | None = Field(default=None, description="Raw AltDS-TWR intervals, converted by seed 000 eq. 1 "
+                                                        "(instead of `distance_m`).")
     samples_m: list[Annotated[float, Field(allow_inf_nan=False, ge=0.0)]] | None = Field(default=None, max_length=1000)
     rx_power_dbm: PowerDbm | None = None
     fp_power_dbm: PowerDbm | None = None
+
+    @model_validator(mode="after")
+    def _distance_or_intervals(self):
+        if (self.distance_m is None) == (self.twr is None):
+            raise ValueError("give exactly one of 'distance_m' or 'twr'")
+        if self.twr is not None:
+            self.distance_m = self.twr.distance_m()
+            if not self.distance_m >= 0.0:
+                raise ValueError("the 'twr' intervals give a negative time of flight")
+        return self
 
 
 class UwbReportIn(_Payload):

@@ -153,3 +153,26 @@ def test_sequence_numbers_are_64_bit(client, live_server, doc, site_id):
         assert client.post("/api/v1/measurements/uwb", json=report).json()["accepted"] == 1
     again = uwb_report(doc, tag, 2.0, 2.0, timestamp=1.0, gateway_id=f"gw-{site_id}", seq=2**62)
     assert client.post("/api/v1/measurements/uwb", json=again).json()["duplicates"] == 1
+
+
+def test_ranges_may_carry_twr_intervals_instead_of_a_distance(client, live_server, doc, site_id):
+    from app.estimation.ranging import SPEED_OF_LIGHT_M_S
+
+    tag = f"{site_id}-twr"
+    ranges = []
+    for r in ranges_for(doc, 3.0, 4.0):
+        tof_s = r["distance_m"] / SPEED_OF_LIGHT_M_S
+        ranges.append({"anchor_id": r["anchor_id"], "twr": {"round1_s": 2 * tof_s + 3e-4, "reply1_s": 3e-4,
+                                                             "round2_s": 2 * tof_s + 7e-4, "reply2_s": 7e-4}})
+    report = {"tag_id": tag, "site_id": site_id, "timestamp": 20.0, "ranges": ranges}
+    assert client.post("/api/v1/measurements/uwb", json=report).status_code == 202
+    drain(live_server)
+    fix = client.get(f"/api/v1/tags/{tag}/position").json()
+    assert math.hypot(fix["x_m"] - 3.0, fix["y_m"] - 4.0) < 1e-3
+    bad = json.loads(json.dumps(report))
+    bad["ranges"][0]["twr"]["reply1_s"] = 1.0  # a reply longer than its round
+    r = client.post("/api/v1/measurements/uwb", json=bad)
+    assert r.status_code == 422 and "ranges[0].twr" in r.json()["detail"] and "shorter" in r.json()["detail"]
+    both = json.loads(json.dumps(report))
+    both["ranges"][0]["distance_m"] = 3.0
+    assert client.post("/api/v1/measurements/uwb", json=both).status_code == 422

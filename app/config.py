@@ -29,6 +29,11 @@ class Settings(BaseSettings):
         default=None,
         description="redis://... to fan positions out between several workers; unset = in-process.",
     )
+    namespace: str = Field(
+        default="locus", min_length=1, max_length=64, pattern=r"^[A-Za-z0-9._-]+$",
+        description="Names this installation on shared brokers (the Redis channel `<namespace>:positions`, the MQTT "
+                    "client id), so two installations sharing a Redis or Mosquitto never see each other's traffic.",
+    )
     method: str = Field(default="auto", description="Estimation method (see Methods).")
     nlos_model_path: str | None = Field(
         default=None,

@@ -14,7 +14,7 @@ from app.locating.locator import Locator
 from app.locating.site_cache import SiteCache
 from app.positions.store import DatabaseReportStore
 from app.storage.db import Database, DatabaseUnavailable, migrate_to_head
-from app.streaming.bus import LocalBus, RedisBus
+from app.streaming.bus import LocalBus, RedisBus, channel_for
 from app.streaming.hub import Hub
 
 log = logging.getLogger("locus")
@@ -42,7 +42,8 @@ class Services:
             max_fixes_per_frame=settings.stream_max_fixes_per_frame,
             max_pending_fixes=settings.stream_max_pending_fixes,
         )
-        bus = RedisBus(hub, settings.redis_url) if settings.redis_url else LocalBus(hub)
+        bus = (RedisBus(hub, settings.redis_url, channel=channel_for(settings.namespace)) if settings.redis_url
+               else LocalBus(hub))
         locator = Locator(
             Engine(sites.get, EngineSettings.from_settings(settings, method=settings.method)),
             reports=DatabaseReportStore(db, sites.get),

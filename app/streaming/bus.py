@@ -14,7 +14,11 @@ import logging
 from app.streaming.hub import Hub
 
 log = logging.getLogger("locus.stream")
-CHANNEL = "locus:positions"
+
+
+def channel_for(namespace: str) -> str:
+    """The Redis channel of one installation (LOCUS_NAMESPACE)."""
+    return f"{namespace}:positions"
 
 
 class LocalBus:
@@ -35,7 +39,7 @@ class LocalBus:
 
 
 class RedisBus:
-    def __init__(self, hub: Hub, url: str, *, channel: str = CHANNEL):
+    def __init__(self, hub: Hub, url: str, *, channel: str = channel_for("locus")):
         import redis.asyncio as redis
 
         self.hub = hub

@@ -99,3 +99,36 @@ def test_redis_fans_out_between_workers(postgres_schema_url):
         for server, thread, _ in (a, b):
             server.should_exit = True
             thread.join(timeout=10)
+
+
+def test_installations_sharing_a_redis_keep_to_their_own_namespace(postgres_schema_url, tmp_path):
+    """Two installations on one Redis (LOCUS_NAMESPACE differs): neither sees the other's fixes."""
+    redis = pytest.importorskip("redis")
+    try:
+        redis.Redis(host="127.0.0.1", port=6379, socket_connect_timeout=2).ping()
+    except redis.exceptions.ConnectionError:
+        import os
+
+        if os.environ.get("CI"):
+            pytest.fail("Redis unreachable at 127.0.0.1:6379")
+        pytest.skip("Redis unreachable")
+    url = "redis://127.0.0.1:6379/0"
+    ours = start_server(postgres_schema_url, redis_url=url, namespace=f"ns-a-{time.time_ns()}")
+    theirs = start_server(f"sqlite:///{tmp_path / 'theirs.db'}", redis_url=url, namespace=f"ns-b-{time.time_ns()}")
+    try:
+        site = f"ns-{int(time.time() * 1000)}"
+        doc = square_room_deployment(site)
+        with httpx.Client(base_url=ours[2].base_url, headers=ours[2].headers) as c:
+            assert c.put(f"/api/v1/sites/{site}/deployment", json=doc).status_code == 200
+            with connect(f"{theirs[2].ws_url}/api/v1/stream?token={theirs[2].admin_key}") as other, \
+                 connect(f"{ours[2].ws_url}/api/v1/stream?site_id={site}&token={ours[2].admin_key}") as mine:
+                other.recv(timeout=5)
+                mine.recv(timeout=5)
+                c.post("/api/v1/measurements/uwb", json=uwb_report(doc, f"{site}-t", 4.0, 4.0, timestamp=9.0))
+                assert positions_of(receive_until(mine, lambda fs: len(positions_of(fs)) >= 1))
+                with pytest.raises(TimeoutError):
+                    other.recv(timeout=1.0)
+    finally:
+        for server, thread, _ in (ours, theirs):
+            server.should_exit = True
+            thread.join(timeout=10)

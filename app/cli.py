@@ -36,6 +36,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     settings = _settings(args)
+    # Reach and migrate the database once, here: a wrong URL or a missing database is one clear
+    # line and a non-zero exit, not a traceback from every worker.
+    _database(args).dispose()
     _export_env(settings)
     if settings.workers > 1 and settings.database_url.startswith("sqlite"):
         log.warning("several workers on SQLite serialise their writes; PostgreSQL scales better")
@@ -59,15 +62,17 @@ def _safe_url(url: str) -> str:
     return make_url(url).render_as_string(hide_password=True)
 
 
-def _seed(settings, doc: dict, lines: list[dict]) -> None:
+# Imports and seeding are one transaction each, longer than a request may take.
+LONG_WORK_S = 3600.0
+
+
+def _seed(args, doc: dict, lines: list[dict]) -> None:
     from app.deployment.schemas import DeploymentDocument
     from app.deployment.service import import_document
-    from app.storage.db import Database, migrate_to_head
     from app.survey import service as survey
 
-    db = Database(settings.database_url)
-    migrate_to_head(db.engine)
-    with db.unit_of_work() as session:
+    db = _database(args)
+    with db.unit_of_work(timeout_s=LONG_WORK_S) as session:
         import_document(session, DeploymentDocument.model_validate(doc))
         summary = survey.summary(session, doc["site"]["id"])
         if lines and summary.wifi_fingerprints + summary.uwb_fingerprints == 0:
@@ -98,12 +103,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from app.simulation.scenarios import demo_deployment, demo_survey_lines
 
     if args.database_url is None and not os.environ.get("LOCUS_DATABASE_URL"):
-        args.database_url = f"sqlite:///{Path.cwd() / 'locus-demo.db'}"
+        args.database_url = f"sqlite:///{Path.cwd() / DEMO_DB}"
     # The demo is for trying Locus on one's own machine: open, and it says so at start.
     settings = _settings(args).model_copy(update={"auth": "off"})
     doc = demo_deployment()
     # The flat surveyed as seed 000 describes (FAUL distance vectors) and a WiFi radio map.
-    _seed(settings, doc, demo_survey_lines(np.random.default_rng(7)))
+    _seed(args, doc, demo_survey_lines(np.random.default_rng(7)))
     url = f"http://{settings.host}:{settings.port}"
     server = uvicorn.Server(uvicorn.Config(create_app(settings), host=settings.host, port=settings.port,
                                            log_level="warning", ws="websockets-sansio", ws_max_size=WS_MAX_BYTES))
@@ -113,7 +118,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
         if not _wait_healthy(url):
             log.error("the demo server did not come up on %s", url)
             return
-        print(f"Locus demo: open {url}/  ({args.tags} simulated tags walking the demo flat; Ctrl-C stops)", flush=True)
+        print(f"Locus demo: open {url}/  ({args.tags} simulated tags walking the demo flat; Ctrl-C stops)\n"
+              f"  database: {_safe_url(settings.database_url)} (pass it to other commands: "
+              f"--database-url {_safe_url(settings.database_url)})", flush=True)
         run_simulation(doc, url, n_tags=args.tags, rate_hz=args.rate_hz, stop_event=stop,
                        duration_s=args.duration_s, seed=int(time.time()))
         if args.duration_s is not None:
@@ -132,18 +139,51 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from app.simulation.live import run_simulation
 
     doc = json.loads(Path(args.deployment).read_text())
+    errors: list[str] = []
+
+    def note(path, error) -> None:
+        if len(errors) < 1:
+            errors.append(f"{path}: HTTP {error.status_code}: {error.text[:200]}" if hasattr(error, "status_code")
+                          else f"{path}: {error}")
+
     counts = run_simulation(doc, args.url, n_tags=args.tags, rate_hz=args.rate_hz, duration_s=args.duration_s,
-                            seed=args.seed, put_deployment=args.put_deployment)
+                            seed=args.seed, put_deployment=args.put_deployment,
+                            api_key=args.key or os.environ.get("LOCUS_API_KEY"), on_error=note)
     print(json.dumps(counts))
+    if counts["posts_failed"]:
+        print(f"locus simulate: {counts['posts_failed']} of {counts['posts_failed'] + counts['posts_ok']} posts "
+              f"failed; the first: {errors[0] if errors else '?'}", file=sys.stderr)
+        return 1
     return 0
 
 
+DEMO_DB = "locus-demo.db"
+
+
 def _database(args: argparse.Namespace):
+    """The database the command names, migrated to head; an unreachable or missing one is a
+    :class:`CommandError` (one line, exit 2)."""
+    from sqlalchemy.exc import ArgumentError, DBAPIError, NoSuchModuleError
+
     from app.storage.db import Database, migrate_to_head
 
-    db = Database(_settings(args).database_url)
-    migrate_to_head(db.engine)
+    url = _settings(args).database_url
+    try:
+        db = Database(url)
+    except (ArgumentError, NoSuchModuleError, ValueError) as exc:
+        raise CommandError(f"{url!r} is not a database URL Locus can use ({exc}); expected sqlite:///FILE, a file "
+                           "path, or postgresql://user@host:5432/db") from None
+    try:
+        migrate_to_head(db.engine)
+    except DBAPIError as exc:
+        db.dispose()
+        reason = str(exc.orig).strip().splitlines()[0] if exc.orig is not None else str(exc)
+        raise CommandError(f"cannot use the database {db.safe_url}: {reason}") from None
     return db
+
+
+class CommandError(Exception):
+    """A failure the user can fix, told in one line (exit 2); --debug shows the traceback."""
 
 
 def floorplan_files(path: Path, doc, settings) -> dict[str, tuple[str, bytes]]:
@@ -195,7 +235,7 @@ def cmd_deploy_import(args: argparse.Namespace) -> int:
         return 2
     db = _database(args)
     try:
-        with db.unit_of_work() as session:
+        with db.unit_of_work(timeout_s=LONG_WORK_S) as session:
             result = import_document(session, doc, limits=DeploymentLimits.from_settings(settings))
             for floor_id, (media, data) in images.items():
                 repository.put_floorplan(session, doc.site.id, floor_id, media, data)
@@ -216,7 +256,10 @@ def cmd_deploy_export(args: argparse.Namespace) -> int:
         with db.unit_of_work() as session:
             doc = export_document(session, args.site_id).dump()
     except LocusError as exc:
-        print(exc.to_dict()["detail"], file=sys.stderr)
+        hint = ""
+        if exc.status == 404 and (Path.cwd() / DEMO_DB).exists() and DEMO_DB not in db.url:
+            hint = f" (the demo's database is ./{DEMO_DB}: add --database-url sqlite:///{Path.cwd() / DEMO_DB})"
+        print(f"locus deploy export: {exc.to_dict()['detail']} in {db.safe_url}{hint}", file=sys.stderr)
         return 2
     text = json.dumps(doc, indent=2)
     if args.output:
@@ -237,7 +280,7 @@ def cmd_fingerprints_import(args: argparse.Namespace) -> int:
     try:
         lines = [line for line in read_jsonl(Path(args.file)) if line.get("kind") in service.SURVEY_KINDS]
         bar = ProgressBar(f"import {Path(args.file).name}")
-        with db.unit_of_work() as session:
+        with db.unit_of_work(timeout_s=LONG_WORK_S) as session:
             summary = service.import_lines(session, args.site, lines,
                                            progress=lambda done: bar.update(done, len(lines)))
         bar.close()
@@ -348,6 +391,7 @@ def build_parser() -> argparse.ArgumentParser:
     from app.config import NLOS_CLASSIFIERS
 
     parser = argparse.ArgumentParser(prog="locus", description=__doc__)
+    parser.add_argument("--debug", action="store_true", help="show tracebacks and debug logs")
     sub = parser.add_subparsers(dest="command", required=True)
 
     def server_options(p: argparse.ArgumentParser) -> None:
@@ -375,6 +419,7 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--duration-s", type=float, default=None)
     simulate.add_argument("--seed", type=int, default=0)
     simulate.add_argument("--put-deployment", action="store_true", help="PUT the deployment to the server first")
+    simulate.add_argument("--key", default=None, help="API key to post with (default: LOCUS_API_KEY)")
     simulate.set_defaults(func=cmd_simulate)
 
     deploy = sub.add_parser("deploy", help="import or export a deployment file").add_subparsers(dest="action", required=True)
@@ -440,10 +485,42 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    logging.getLogger("httpx").setLevel(logging.WARNING)  # one line per simulated POST is noise
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    level = logging.DEBUG if args.debug else logging.INFO
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("httpx").setLevel(logging.WARNING)  # one line per simulated POST is noise
+    if not args.debug:
+        logging.getLogger("alembic").setLevel(logging.WARNING)  # seven lines per command said nothing
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        return 130
+    except Exception as exc:
+        if args.debug:
+            raise
+        print(f"locus {args.command}: {_one_line(exc)}", file=sys.stderr)
+        return 2
+
+
+def _one_line(exc: Exception) -> str:
+    """What went wrong, without a traceback (``--debug`` shows it)."""
+    from pydantic import ValidationError
+
+    from app.errors import LocusError
+
+    if isinstance(exc, CommandError):
+        return str(exc)
+    if isinstance(exc, FileNotFoundError):
+        return f"{exc.filename}: no such file"
+    if isinstance(exc, (IsADirectoryError, PermissionError)):
+        return f"{exc.filename}: {exc.strerror}"
+    if isinstance(exc, json.JSONDecodeError):
+        return f"not valid JSON: {exc}"
+    if isinstance(exc, LocusError):
+        return exc.to_dict()["detail"]
+    if isinstance(exc, ValidationError):
+        return "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()[:5])
+    return f"{type(exc).__name__}: {exc} (run with --debug for the traceback)"
 
 
 if __name__ == "__main__":

@@ -146,6 +146,7 @@ def run_simulation(
     client: httpx.Client | None = None,
     put_deployment: bool = False,
     gateway_id: str | None = None,
+    api_key: str | None = None,
 ) -> dict[str, int]:
     """Walk ``n_tags`` simulated tags and post their measurements to a server, paced in
     real time at ``rate_hz`` ticks per second.
@@ -155,7 +156,8 @@ def run_simulation(
     are the deployment's first ``n_tags`` tags when it lists enough, else ``sim-1``...
     ``on_error(path, exception_or_response)`` is called for every failed POST (the run
     goes on). ``put_deployment`` first PUTs the deployment to
-    ``/api/v1/sites/{site_id}/deployment``.
+    ``/api/v1/sites/{site_id}/deployment``. ``api_key`` is sent as the bearer token (an
+    ``ingest`` key posts; PUTting the deployment needs ``admin``).
 
     Returns counts: ``ticks``, ``uwb_reports``, ``wifi_scans`` (posted and accepted),
     ``posts_ok``, ``posts_failed``.
@@ -175,7 +177,8 @@ def run_simulation(
     stop_event = stop_event or threading.Event()
     dt_s = 1.0 / rate_hz
     own_client = client is None
-    client = client or httpx.Client(base_url=base_url.rstrip("/"), timeout=timeout_s)
+    headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+    client = client or httpx.Client(base_url=base_url.rstrip("/"), timeout=timeout_s, headers=headers)
     poster = _Poster(client, on_error)
     counts = {"ticks": 0, "uwb_reports": 0, "wifi_scans": 0}
     seq = 0
@@ -183,7 +186,10 @@ def run_simulation(
     try:
         if put_deployment:
             try:
-                client.put(f"/api/v1/sites/{deployment['site']['id']}/deployment", json=deployment)
+                answer = client.put(f"/api/v1/sites/{deployment['site']['id']}/deployment", json=deployment)
+                if answer.status_code >= 300:
+                    log.warning("simulation: the server refused the deployment (HTTP %d: %s)", answer.status_code,
+                                answer.text[:200])
             except httpx.HTTPError as exc:
                 log.warning("simulation: could not PUT the deployment (%s)", exc)
         start = time.monotonic()

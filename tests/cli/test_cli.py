@@ -177,3 +177,60 @@ def test_demo_serves_moving_tags(tmp_path):
         process.terminate()
         output, _ = process.communicate(timeout=20)
     assert f"open {base}/" in output
+
+
+def run_locus(*argv: str, env: dict | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
+    import os
+
+    return subprocess.run([sys.executable, "-m", "app.cli", *argv], capture_output=True, text=True, timeout=timeout,
+                          env={**os.environ, **(env or {})})
+
+
+def test_failures_are_one_clear_line_and_a_non_zero_exit(tmp_path):
+    from tests.conftest import POSTGRES_URL, postgres_reachable
+
+    cases = [
+        (["deploy", "import", str(tmp_path / "nope.json"), "--database-url", f"sqlite:///{tmp_path / 'a.db'}"],
+         "nope.json: no such file"),
+        (["deploy", "export", "x", "--database-url", "mongodb://localhost/x"], "is not a database URL"),
+        (["auth", "list", "--database-url", "postgresql+psycopg://postgres@127.0.0.1:1/none"], "cannot use the database"),
+    ]
+    if postgres_reachable():
+        missing = POSTGRES_URL.rsplit("/", 1)[0] + "/locus_no_such_database"
+        cases.append((["serve", "--port", "1", "--database-url", missing], 'database "locus_no_such_database" does not'))
+    for argv, words in cases:
+        run = run_locus(*argv)
+        assert run.returncode == 2, (argv, run.stdout, run.stderr)
+        lines = [line for line in run.stderr.splitlines() if line.strip()]
+        assert len(lines) == 1 and words in lines[0], (argv, run.stderr)
+        assert "Traceback" not in run.stderr
+    debug = run_locus("--debug", "deploy", "import", str(tmp_path / "nope.json"))
+    assert debug.returncode != 0 and "Traceback" in debug.stderr
+
+
+def test_database_urls_as_people_paste_them(tmp_path):
+    """A plain file path is SQLite; postgres:// and postgresql:// are PostgreSQL (psycopg 3)."""
+    from tests.conftest import POSTGRES_URL, postgres_reachable
+
+    urls = [str(tmp_path / "plain.db")]
+    if postgres_reachable():
+        urls.append(POSTGRES_URL.replace("postgresql+psycopg://", "postgres://"))
+    for url in urls:
+        run = run_locus("auth", "list", "--json", "--database-url", url)
+        assert run.returncode == 0, run.stderr
+        assert "alembic" not in run.stderr.lower()  # migrations are quiet unless --debug
+    assert (tmp_path / "plain.db").exists()
+
+
+def test_simulate_exits_non_zero_when_posts_fail(tmp_path, live_server):
+    doc = square_room_deployment("sim-refused")
+    path = tmp_path / "d.json"
+    path.write_text(json.dumps(doc))
+    run = run_locus("simulate", "--deployment", str(path), "--url", live_server.base_url, "--duration-s", "1",
+                    "--key", "locus_wrong")
+    assert run.returncode == 1 and "posts failed" in run.stderr and "401" in run.stderr
+    key = live_server.key("admin")
+    run = run_locus("simulate", "--deployment", str(path), "--url", live_server.base_url, "--duration-s", "1",
+                    "--put-deployment", env={"LOCUS_API_KEY": key})
+    assert run.returncode == 0, run.stderr
+    assert json.loads(run.stdout.strip().splitlines()[-1])["posts_failed"] == 0

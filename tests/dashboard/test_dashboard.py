@@ -424,3 +424,22 @@ def test_sign_in_asks_for_a_key_and_keeps_it_for_the_tab(
     assert page.evaluate("sessionStorage.getItem('locus.key')") is None
     assert errors == []
     context.close()
+
+
+def test_interactive_docs_work_offline(browser: Browser, live_server, screenshot_dir: Path) -> None:
+    """/docs renders every operation from local files: nothing is fetched from another host."""
+    context = browser.new_context(viewport={"width": 1440, "height": 900})
+    page = context.new_page()
+    requested: list[str] = []
+    errors: list[str] = []
+    page.on("request", lambda request: requested.append(request.url))
+    page.on("pageerror", lambda error: errors.append(str(error)))
+    page.goto(f"{live_server.base_url}/docs")
+    expect(page.locator(".opblock").first).to_be_visible(timeout=WAIT_MS)
+    assert page.locator(".opblock").count() >= 20
+    expect(page.get_by_role("button", name="Authorize")).to_be_visible()
+    page.screenshot(path=str(screenshot_dir / "docs-offline.png"))
+    assert requested and all(url.startswith(live_server.base_url) or url.startswith("data:") for url in requested), \
+        [u for u in requested if not u.startswith(live_server.base_url)]
+    assert errors == []
+    context.close()

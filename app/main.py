@@ -23,8 +23,8 @@ from app.positions.endpoints import router as positions_router
 from app.services import Services
 from app.streaming.endpoints import router as stream_router
 from app.survey.endpoints import router as survey_router
+from app.resources import STATIC_DIR
 
-STATIC_DIR = Path(__file__).resolve().parents[1] / "static"
 log = logging.getLogger("locus")
 
 
@@ -131,7 +131,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     install_docs(app)
 
-    if STATIC_DIR.is_dir():
+    if not STATIC_DIR.is_dir():
+        log.error("the dashboard's files are missing (looked for %s): / will answer 404", STATIC_DIR)
+    else:
         app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
         @app.get("/", include_in_schema=False)

@@ -34,6 +34,19 @@ class Settings(BaseSettings):
         description="Names this installation on shared brokers (the Redis channel `<namespace>:positions`, the MQTT "
                     "client id), so two installations sharing a Redis or Mosquitto never see each other's traffic.",
     )
+    mqtt_url: str | None = Field(
+        default=None,
+        description="mqtt://[user:password@]host:1883 (or mqtts://): also take reports from MQTT and publish fixes "
+                    "and zone events there (CONTRACT §8); unset = no MQTT.",
+    )
+    mqtt_topic_prefix: str = Field(
+        default="locus", min_length=1, max_length=64, pattern=r"^[A-Za-z0-9._-]+(/[A-Za-z0-9._-]+)*$",
+        description="First level of every MQTT topic (`<prefix>/<site_id>/uwb`, ...): `locus` as CONTRACT §8 says; "
+                    "another lets installations share a broker.",
+    )
+    mqtt_positions_qos: int = Field(
+        default=0, ge=0, le=1, description="QoS of published fixes (zone events and errors go with QoS 1).",
+    )
     method: str = Field(default="auto", description="Estimation method (see Methods).")
     nlos_model_path: str | None = Field(
         default=None,

@@ -30,6 +30,7 @@ class Services:
     hub: Hub
     bus: LocalBus | RedisBus
     locator: Locator
+    mqtt: object | None = None  # app.mqtt.bridge.MqttBridge when LOCUS_MQTT_URL is set
 
     @classmethod
     def create(cls, settings: Settings) -> Services:
@@ -44,16 +45,32 @@ class Services:
         )
         bus = (RedisBus(hub, settings.redis_url, channel=channel_for(settings.namespace)) if settings.redis_url
                else LocalBus(hub))
+        outputs: list = [bus.publish]
+
+        async def publish(positions: list[dict], events: list[dict]) -> None:
+            for output in outputs:
+                await output(positions, events)
+
         locator = Locator(
             Engine(sites.get, EngineSettings.from_settings(settings, method=settings.method)),
             reports=DatabaseReportStore(db, sites.get),
-            publish=bus.publish,
+            publish=publish,
             batch_max=settings.locate_batch_max,
             sweep_s=settings.recovery_sweep_s,
             unavailable=(DatabaseUnavailable,),
         )
-        return cls(settings=settings, db=db, keys=KeyStore(db, cache_s=settings.key_cache_s), sites=sites, hub=hub,
-                   bus=bus, locator=locator)
+        services = cls(settings=settings, db=db, keys=KeyStore(db, cache_s=settings.key_cache_s), sites=sites,
+                       hub=hub, bus=bus, locator=locator)
+        if settings.mqtt_url:
+            from app.mqtt.bridge import MqttBridge
+
+            services.mqtt = bridge = MqttBridge(services)
+
+            async def to_mqtt(positions: list[dict], events: list[dict]) -> None:
+                bridge.publish(positions, events)
+
+            outputs.append(to_mqtt)
+        return services
 
     def announce_access(self) -> None:
         """Say at start who can get in: loudly when nobody needs a key, helpfully when no key exists."""
@@ -71,8 +88,12 @@ class Services:
         self.announce_access()
         await self.bus.start()
         self.locator.start()
+        if self.mqtt is not None:
+            self.mqtt.start(asyncio.get_running_loop())
 
     async def stop(self) -> None:
+        if self.mqtt is not None:
+            await asyncio.to_thread(self.mqtt.close)
         await self.locator.stop()
         await self.bus.close()
         self.keys.close()
@@ -92,6 +113,8 @@ class Services:
         broker = await self.bus.problem()
         if broker:
             reasons.append(f"broker: {broker}")
+        if self.mqtt is not None and (problem := self.mqtt.problem()):
+            reasons.append(f"broker: {problem}")
         locator = self.locator
         if locator.stalled_since is not None:
             reasons.append("locator: waiting for the database to store fixes")

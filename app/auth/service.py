@@ -44,11 +44,17 @@ class Forbidden(LocusError):
 
 @dataclass(frozen=True)
 class Principal:
-    """Who is asking: a key's name, scope and site (None: every site)."""
+    """Who is asking: a key's name, scope and site (None: every site); ``kind`` says what the
+    name is ("key", or "topic" for an MQTT topic bound to its site)."""
 
     name: str | None
     scope: str
     site_id: str | None
+    kind: str = "key"
+
+    @property
+    def label(self) -> str:
+        return f"{self.kind} {self.name!r}"
 
     def allows(self, scope: str) -> bool:
         return SCOPES.index(self.scope) >= SCOPES.index(scope)
@@ -58,11 +64,11 @@ class Principal:
 
     def require_site(self, site_id: str | None, *, field: str = "site_id") -> None:
         if not self.may_use(site_id):
-            raise Forbidden(f"key {self.name!r} works on site {self.site_id!r} only, not {site_id!r}", field=field)
+            raise Forbidden(f"{self.label} works on site {self.site_id!r} only, not {site_id!r}", field=field)
 
     def require_scope(self, scope: str) -> None:
         if not self.allows(scope):
-            raise Forbidden(f"key {self.name!r} has scope {self.scope!r}; this needs {scope!r}")
+            raise Forbidden(f"{self.label} has scope {self.scope!r}; this needs {scope!r}")
 
 
 #: Everyone, when LOCUS_AUTH=off.

@@ -342,3 +342,89 @@ class Database:
         if self.watchdog is not None:
             self.watchdog.close()
         self.engine.dispose()
+
+
+class SingletonLock:
+    """Held by one process of an installation at a time, and given up when the process dies:
+    a PostgreSQL session-level advisory lock on a connection of its own, or an ``flock`` on a
+    file beside the SQLite database. For work only one process may do, such as holding the
+    MQTT subscription whose client id the broker keeps the session under."""
+
+    def __init__(self, db: Database, name: str):
+        import hashlib
+
+        self._db = db
+        self.name = name
+        self._key = int.from_bytes(hashlib.sha256(f"locus:{name}".encode()).digest()[:8], "big", signed=True)
+        self._connection = None
+        self._file = None
+
+    def try_acquire(self) -> bool:
+        if self.held:
+            return True
+        if self._db.dialect == "postgresql":
+            return self._try_postgres()
+        return self._try_file()
+
+    @property
+    def held(self) -> bool:
+        return self._connection is not None or self._file is not None
+
+    def _try_postgres(self) -> bool:
+        import psycopg
+
+        conninfo = make_url(self._db.url).set(drivername="postgresql").render_as_string(hide_password=False)
+        try:
+            connection = psycopg.connect(conninfo, autocommit=True, connect_timeout=3, keepalives=1,
+                                         keepalives_idle=10, keepalives_interval=5, keepalives_count=3)
+        except psycopg.Error as error:
+            log.debug("singleton %s: cannot connect (%s)", self.name, error)
+            return False
+        try:
+            got = connection.execute("SELECT pg_try_advisory_lock(%s)", (self._key,)).fetchone()[0]
+        except psycopg.Error:
+            connection.close()
+            return False
+        if not got:
+            connection.close()
+            return False
+        self._connection = connection
+        return True
+
+    def _try_file(self) -> bool:
+        import fcntl
+
+        database = make_url(self._db.url).database
+        if not database or database == ":memory:":
+            self._file = True  # one process only, by construction
+            return True
+        handle = open(f"{database}.{self.name}.lock", "a+")
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            handle.close()
+            return False
+        self._file = handle
+        return True
+
+    def still_held(self) -> bool:
+        """False once the lock is known lost (its database connection broke)."""
+        if self._connection is None:
+            return self.held
+        try:
+            self._connection.execute("SELECT 1")
+            return True
+        except Exception:
+            self.release()
+            return False
+
+    def release(self) -> None:
+        if self._connection is not None:
+            try:
+                self._connection.close()
+            except Exception:
+                pass
+            self._connection = None
+        if self._file is not None and self._file is not True:
+            self._file.close()
+        self._file = None

@@ -43,13 +43,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from app.estimation.trilateration import (
-    RangeSolution,
-    SolveStatus,
-    _as_anchors,
-    _as_per_report,
-    solve_ranges,
-)
+from app.estimation.checks import as_anchors, as_per_report
+from app.estimation.trilateration import RangeSolution, SolveStatus, solve_ranges
 
 __all__ = ["FaulEstimate", "Faul", "DistanceFingerprintKnn"]
 
@@ -364,7 +359,7 @@ class Faul:
         no coarse position and enter the distance DB only.
         """
         self._check_settings()
-        anchors = _as_anchors(anchor_positions_m)
+        anchors = as_anchors(anchor_positions_m)
         m = anchors.shape[0]
         primary = np.asarray(is_primary)
         if primary.shape != (m,) or not (primary.dtype == bool or np.isin(primary, (0, 1)).all()):
@@ -395,7 +390,7 @@ class Faul:
         fp = _as_distances(raw, m, "fingerprint_distances_m")
         zones = _as_zone_labels(fingerprint_zones, fp.shape[0], los.shape[0], allow_none=False,
                                 name="fingerprint_zones")
-        self.tag_height_m_ = float(_as_per_report(tag_height_m, 1, "tag_height_m")[0])
+        self.tag_height_m_ = float(as_per_report(tag_height_m, 1, "tag_height_m")[0])
 
         self.anchor_positions_m_ = anchors
         self.is_primary_ = primary
@@ -502,7 +497,7 @@ class Faul:
         """
         self._check_fitted()
         d = _as_distances(distances_m, self.anchor_positions_m_.shape[0])
-        height = _as_per_report(tag_height_m, d.shape[0], "tag_height_m")
+        height = as_per_report(tag_height_m, d.shape[0], "tag_height_m")
         return self._identify(d, height)
 
     def _identify(self, d: np.ndarray, height: np.ndarray) -> np.ndarray:
@@ -602,7 +597,7 @@ class Faul:
         m = self.anchor_positions_m_.shape[0]
         d = _as_distances(distances_m, m)
         n = d.shape[0]
-        height = _as_per_report(tag_height_m, n, "tag_height_m")
+        height = as_per_report(tag_height_m, n, "tag_height_m")
         zone = self._identify(d, height)
 
         has_zone = zone >= 0

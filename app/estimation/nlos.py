@@ -24,14 +24,8 @@ from typing import Literal
 
 import numpy as np
 
-from app.estimation.trilateration import (
-    RangeSolution,
-    SolveStatus,
-    _as_anchors,
-    _as_ranges,
-    _check_positive,
-    solve_ranges,
-)
+from app.estimation.checks import as_anchors, as_ranges, check_positive
+from app.estimation.trilateration import RangeSolution, SolveStatus, solve_ranges
 
 __all__ = [
     "DEFAULT_POWER_THRESHOLD_DB",
@@ -151,10 +145,10 @@ def nlos_from_residuals(
     -------
     is_nlos : (n, m) bool
     """
-    anchors = _as_anchors(anchor_positions_m)
-    ranges = _as_ranges(ranges_m, anchors.shape[0])
-    sigma = _check_positive(range_sigma_m, "range_sigma_m")
-    threshold = _check_positive(threshold_sigma, "threshold_sigma")
+    anchors = as_anchors(anchor_positions_m)
+    ranges = as_ranges(ranges_m, anchors.shape[0])
+    sigma = check_positive(range_sigma_m, "range_sigma_m")
+    threshold = check_positive(threshold_sigma, "threshold_sigma")
     if int(min_ranges) < 4:
         raise ValueError(f"Expected min_ranges >= 4, got {min_ranges}")
     n, m = ranges.shape
@@ -252,8 +246,8 @@ def locate_uwb(
     -------
     UwbFix
     """
-    anchors = _as_anchors(anchor_positions_m)
-    ranges = _as_ranges(ranges_m, anchors.shape[0])
+    anchors = as_anchors(anchor_positions_m)
+    ranges = as_ranges(ranges_m, anchors.shape[0])
     n, m = ranges.shape
     weight = float(nlos_weight)
     if not (0.0 < weight <= 1.0):

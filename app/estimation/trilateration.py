@@ -25,6 +25,11 @@ from typing import Literal
 
 import numpy as np
 
+from app.estimation.checks import as_anchors as _as_anchors
+from app.estimation.checks import as_per_report as _as_per_report
+from app.estimation.checks import as_ranges as _as_ranges
+from app.estimation.checks import check_positive as _check_positive
+
 __all__ = [
     "SolveStatus",
     "RangeSolution",
@@ -111,41 +116,6 @@ class RangeSolution:
 # --------------------------------------------------------------------------- validation
 
 
-def _as_anchors(anchor_positions_m) -> np.ndarray:
-    a = np.asarray(anchor_positions_m, dtype=float)
-    if a.ndim != 2 or a.shape[1] != 3 or a.shape[0] < 1:
-        raise ValueError(f"Expected anchor_positions_m of shape (m, 3), got {a.shape}")
-    if not np.isfinite(a).all():
-        raise ValueError("Expected finite anchor_positions_m, got NaN or inf")
-    return a
-
-
-def _as_ranges(ranges_m, n_anchors: int) -> np.ndarray:
-    d = np.asarray(ranges_m, dtype=float)
-    if d.ndim == 1:
-        d = d[None, :]
-    if d.ndim != 2 or d.shape[1] != n_anchors:
-        raise ValueError(
-            f"Expected ranges_m of shape (n, {n_anchors}) matching the anchors, got {d.shape}"
-        )
-    if np.isinf(d).any():
-        raise ValueError("Expected finite ranges_m or NaN for 'not measured', got inf")
-    if (d < 0).any():
-        raise ValueError(f"Expected non-negative ranges_m, got minimum {np.nanmin(d)}")
-    return d
-
-
-def _as_per_report(value, n: int, name: str) -> np.ndarray:
-    v = np.asarray(value, dtype=float)
-    if v.ndim == 0:
-        v = np.full(n, float(v))
-    if v.shape != (n,):
-        raise ValueError(f"Expected {name} as a float or shape ({n},), got {v.shape}")
-    if not np.isfinite(v).all():
-        raise ValueError(f"Expected finite {name}, got NaN or inf")
-    return v
-
-
 def _as_weights(weights, shape: tuple[int, int]) -> np.ndarray:
     if weights is None:
         return np.ones(shape)
@@ -157,13 +127,6 @@ def _as_weights(weights, shape: tuple[int, int]) -> np.ndarray:
     if (w < 0).any() or np.isinf(w).any():
         raise ValueError("Expected finite non-negative weights, got a negative or inf value")
     return np.nan_to_num(w, nan=0.0)
-
-
-def _check_positive(value: float, name: str) -> float:
-    value = float(value)
-    if not np.isfinite(value) or value <= 0:
-        raise ValueError(f"Expected {name} > 0, got {value}")
-    return value
 
 
 # --------------------------------------------------------------------------- small algebra

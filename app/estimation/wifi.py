@@ -45,6 +45,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import sparse
 
+from app.estimation.checks import as_rss
+
 __all__ = [
     "DEFAULT_SELECTION_GRID",
     "WifiEstimate",
@@ -219,20 +221,8 @@ class WifiKnn:
         this one's distances.
         """
         self._check_settings()
-        rss = self._as_rss(rss_dbm, getattr(self, "n_aps_", None))
+        rss = as_rss(rss_dbm, getattr(self, "n_aps_", None))
         return self._represent(rss)
-
-    @staticmethod
-    def _as_rss(rss_dbm, n_aps: int | None) -> np.ndarray:
-        rss = np.asarray(rss_dbm, dtype=float)
-        if rss.ndim == 1:
-            rss = rss[None, :]
-        if rss.ndim != 2 or (n_aps is not None and rss.shape[1] != n_aps):
-            want = "(q, a)" if n_aps is None else f"(q, {n_aps})"
-            raise ValueError(f"Expected rss_dbm of shape {want}, got {rss.shape}")
-        if np.isinf(rss).any():
-            raise ValueError("Expected finite rss_dbm or NaN for 'not heard', got inf")
-        return rss
 
     # ------------------------------------------------------------------ fit / predict
 
@@ -246,7 +236,7 @@ class WifiKnn:
         floors : (f,) labels (str or int), the floor of each fingerprint.
         """
         self._check_settings()
-        rss = self._as_rss(rss_dbm, None)
+        rss = as_rss(rss_dbm, None)
         f = rss.shape[0]
         pos = np.asarray(positions_m, dtype=float)
         if pos.shape != (f, 2) or not np.isfinite(pos).all():
@@ -300,7 +290,7 @@ class WifiKnn:
         """Estimate position and floor of scans, (q, a) RSS in dBm (NaN = not heard)."""
         if not hasattr(self, "features_"):
             raise ValueError("Expected a fitted WifiKnn: call fit before predict")
-        rss = self._as_rss(rss_dbm, self.n_aps_)
+        rss = as_rss(rss_dbm, self.n_aps_)
         q_all = self._represent(rss) - self._base()
         idx, dist = self._neighbors_batched(q_all, self.n_candidates)
         return self._vote(q_all, idx, dist)
@@ -317,7 +307,7 @@ class WifiKnn:
             raise ValueError(
                 f"Expected 1 <= n_neighbors <= n_samples_fit = {self.features_.shape[0]}, got {n}"
             )
-        rss = self._as_rss(rss_dbm, self.n_aps_)
+        rss = as_rss(rss_dbm, self.n_aps_)
         return self._neighbors_batched(self._represent(rss) - self._base(), n)
 
     def _neighbors_batched(
@@ -727,7 +717,7 @@ def select_wifi_knn(
     if not floor_miss_penalty_m >= 0:
         raise ValueError(f"Expected floor_miss_penalty_m >= 0, got {floor_miss_penalty_m}")
 
-    rss = WifiKnn._as_rss(rss_dbm, None)
+    rss = as_rss(rss_dbm, None)
     f = rss.shape[0]
     pos = np.asarray(positions_m, dtype=float)
     floors_arr = np.asarray(floors, dtype=object)

@@ -26,6 +26,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from app.estimation.checks import as_rss
 from app.estimation.wifi import WifiKnn, represent_rss
 
 __all__ = [
@@ -75,7 +76,7 @@ class _RpClassifier(ABC):
     ):
         """Learn from a radio map: rss_dbm (n, a) dBm, NaN = not heard; rp_ids (n,) RP of
         each scan; positions_m (n, 2) m and floors (n,) optional (what predict_rp returns)."""
-        rss = WifiKnn._as_rss(rss_dbm, None)
+        rss = as_rss(rss_dbm, None)
         n = rss.shape[0]
         ids = np.asarray(rp_ids, dtype=object)
         if ids.shape != (n,):
@@ -117,7 +118,7 @@ class _RpClassifier(ABC):
         """Classify scans (q, a) dBm, NaN = not heard, to reference points."""
         if not hasattr(self, "rp_ids_"):
             raise ValueError(f"Expected a fitted {type(self).__name__}: call fit before predict_rp")
-        rss = WifiKnn._as_rss(rss_dbm, self.n_aps_)
+        rss = as_rss(rss_dbm, self.n_aps_)
         index, confidence = self._predict(rss)
         return RpPrediction(
             rp_index=index,
@@ -313,7 +314,7 @@ class GaussianRpClassifier(_RpClassifier):
         """(q, r) log-likelihood of each scan at each RP (eq. 17 summed over APs)."""
         if not hasattr(self, "mean_db_"):
             raise ValueError("Expected a fitted GaussianRpClassifier: call fit first")
-        x = self._db(WifiKnn._as_rss(rss_dbm, self.n_aps_))
+        x = self._db(as_rss(rss_dbm, self.n_aps_))
         inv_var = 1.0 / self.std_db_**2  # (r, a)
         quad = (x**2) @ inv_var.T - 2.0 * x @ (self.mean_db_ * inv_var).T
         quad += np.einsum("ra,ra->r", self.mean_db_**2, inv_var)[None, :]
@@ -352,7 +353,7 @@ def cross_val_predict_rp(
     ``position_m`` (n, 2), ``floor`` and ``fold``.
     """
     rng = np.random.default_rng(rng)
-    rss = WifiKnn._as_rss(rss_dbm, None)
+    rss = as_rss(rss_dbm, None)
     n = rss.shape[0]
     ids = np.asarray(rp_ids, dtype=object)
     if ids.shape != (n,):

@@ -44,9 +44,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from app.estimation.checks import as_anchors, as_per_report
-from app.estimation.trilateration import RangeSolution, SolveStatus, solve_ranges
+from app.estimation.contract import Estimate, RangeBatch, Survey
+from app.estimation.trilateration import RangeSolution, SolveStatus, _RangingMethod, solve_ranges
 
-__all__ = ["FaulEstimate", "Faul", "DistanceFingerprintKnn"]
+__all__ = ["DistanceFingerprintKnn", "DistanceFingerprintLocator", "Faul", "FaulEstimate", "FaulLocator"]
 
 # Reports x fingerprints held at once in the eq. 4 distance computation (32 MB of float64).
 _CHUNK_ELEMENTS = 2**22
@@ -693,3 +694,86 @@ class DistanceFingerprintKnn:
             position[sl] = np.where(ok[:, None], self.positions_m_[nn].mean(axis=1), np.nan)
             status[sl] = np.where(ok, SolveStatus.OK, SolveStatus.TOO_FEW_RANGES)
         return position, status
+
+
+# --------------------------------------------------------------------------- the methods
+
+
+class FaulLocator(_RangingMethod):
+    """``faul``: :class:`Faul` fitted on one floor's zone-labelled survey vectors (seed 000).
+
+    The covariance is the final weighted solve's with FAUL's relative weights scaled so a
+    measured distance counts with ``range_sigma_m`` and a virtual one with
+    ``sqrt(w_p / w_s)`` times it. Labels: "uwb" (all three LOS-set distances measured) or
+    "uwb_vdm" (some virtual). Measured ranges outside the zone's LOS-set are NLOS by the
+    survey's design. NOT_FITTED rows where the floor's survey holds no vector of a zone
+    with a complete LOS-set (or fewer than 3 primary anchors).
+    """
+
+    requires_survey = True
+
+    def __init__(self, *, range_sigma_m: float = 0.05, vdm_neighbors: int | str = "auto"):
+        self.range_sigma_m = range_sigma_m
+        self.vdm_neighbors = vdm_neighbors
+
+    def fit(self, survey: Survey) -> "FaulLocator":
+        super().fit(survey)
+        self.faul_ = None
+        keep = survey.zones >= 0
+        if survey.anchor_is_primary.sum() >= 3 and len(survey.los_sets) and keep.any():
+            self.faul_ = Faul(range_sigma_m=self.range_sigma_m, vdm_neighbors=self.vdm_neighbors).fit(
+                survey.anchor_positions_m, survey.anchor_is_primary, survey.los_sets,
+                np.nan_to_num(survey.ranges_m[keep], nan=0.0), survey.zones[keep],
+                tag_height_m=survey.tag_height_m)
+        return self
+
+    def predict(self, batch: RangeBatch) -> Estimate:
+        anchors = self._anchors(batch)
+        n, m = batch.ranges_m.shape
+        if self.faul_ is None:
+            return Estimate.failed(n, m, SolveStatus.NOT_FITTED, label="faul")
+        estimate = self.faul_.predict(batch.ranges_m, tag_height_m=batch.tag_height_m)
+        ok = estimate.status == SolveStatus.OK
+        virtual = estimate.virtual_mask
+        measured = estimate.used_mask & ~virtual
+        outside = np.isfinite(batch.ranges_m) & ~estimate.used_mask
+        covariance = estimate.solution.covariance_m2[:, :2, :2] * self.faul_.w_primary
+        return Estimate(
+            position_m=estimate.position_m, covariance_m2=np.where(ok[:, None, None], covariance, np.nan),
+            status=estimate.status.astype(np.int8),
+            method=np.where(virtual.any(axis=1), "uwb_vdm", "uwb").astype(object),
+            used_mask=measured & ok[:, None], nlos_mask=outside & ok[:, None], los_only=~virtual.any(axis=1) & ok,
+            quality={"gdop": estimate.solution.gdop, "virtual_distances": virtual.sum(axis=1).astype(float)},
+        )
+
+
+class DistanceFingerprintLocator(_RangingMethod):
+    """``knn_distance`` (k = 3, seed 000's C-kNN) and ``fpe`` (k = 1, seed 003's FPE): the
+    mean position of the nearest labelled survey vectors (:class:`DistanceFingerprintKnn`;
+    no covariance). NOT_FITTED where fewer than 3 survey vectors carry a position."""
+
+    requires_survey = True
+
+    def __init__(self, *, n_neighbors: int = 3):
+        self.n_neighbors = n_neighbors
+
+    def fit(self, survey: Survey) -> "DistanceFingerprintLocator":
+        super().fit(survey)
+        labelled = np.isfinite(survey.positions_m).all(axis=1)
+        self.knn_ = None
+        if labelled.sum() >= max(3, int(self.n_neighbors)):
+            self.knn_ = DistanceFingerprintKnn(n_neighbors=self.n_neighbors).fit(
+                np.nan_to_num(survey.ranges_m[labelled], nan=0.0), survey.positions_m[labelled])
+        return self
+
+    def predict(self, batch: RangeBatch) -> Estimate:
+        self._anchors(batch)
+        n, m = batch.ranges_m.shape
+        if self.knn_ is None:
+            return Estimate.failed(n, m, SolveStatus.NOT_FITTED, label="uwb_fp")
+        xy, status = self.knn_.predict(np.nan_to_num(batch.ranges_m, nan=0.0))
+        ok = status == SolveStatus.OK
+        valid = np.isfinite(batch.ranges_m)
+        return Estimate(position_m=np.column_stack([xy, np.full(n, np.nan)]), covariance_m2=np.full((n, 2, 2), np.nan),
+                        status=status.astype(np.int8), method=np.full(n, "uwb_fp", dtype=object),
+                        used_mask=valid & ok[:, None], nlos_mask=np.zeros_like(valid), los_only=np.zeros(n, dtype=bool))

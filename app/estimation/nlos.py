@@ -25,10 +25,18 @@ from typing import Literal
 import numpy as np
 
 from app.estimation.checks import as_anchors, as_ranges, check_positive
-from app.estimation.trilateration import RangeSolution, SolveStatus, solve_ranges
+from app.estimation.contract import Estimate, RangeBatch
+from app.estimation.trilateration import (
+    RangeSolution,
+    SolveStatus,
+    _RangingMethod,
+    estimate_from_solution,
+    solve_ranges,
+)
 
 __all__ = [
     "DEFAULT_POWER_THRESHOLD_DB",
+    "ScreenedUwb",
     "UwbFix",
     "nlos_from_power",
     "nlos_from_residuals",
@@ -301,3 +309,79 @@ def locate_uwb(
     return UwbFix(
         solution=solution, used_mask=weights > 0, nlos_mask=nlos, los_only=los_only
     )
+
+
+# --------------------------------------------------------------------------- the methods
+
+NLOS_CLASSIFIERS = ("rule", "diagnostics", "window_svm")
+
+
+class ScreenedUwb(_RangingMethod):
+    """LOS-screened trilateration by :func:`locate_uwb`: ``uwb`` (the ladder's mitigated
+    screen) and, with ``rule_only``, seed 001's ``filtered_lss``.
+
+    Parameters
+    ----------
+    range_sigma_m : float > 0, unit-weight range sigma (m).
+    nlos_power_threshold_db : the rx - fp rule's threshold (:func:`nlos_from_power`).
+    nlos_weight : weight of NLOS ranges when fewer than 3 are LOS (``rule_only``: 1, all
+        ranges alike, as Filtered_LSS falls back to LSS).
+    nlos_classifier : "rule" (the power rule, residuals where a range has no powers),
+        "diagnostics" (the logistic model on the powers and its learned NLOS excess
+        subtracted; ``los_classifiers``) or "window_svm" (seed 001's SVMs: their P(NLOS)
+        arrives in ``RangeBatch.nlos_probability`` and decides where finite, the rule
+        elsewhere). ``rule_only`` ignores "diagnostics".
+    nlos_model : the document ``locus model train-nlos`` writes (``classifier`` and
+        ``bias_correction``) for "diagnostics"; None = the shipped model.
+    rule_only : Filtered_LSS: no down-weighting, labels "uwb" (LOS only) or "lss".
+    """
+
+    def __init__(self, *, range_sigma_m: float = 0.05, nlos_power_threshold_db: float = DEFAULT_POWER_THRESHOLD_DB,
+                 nlos_weight: float = 0.1, nlos_classifier: str = "rule", nlos_model: dict | None = None,
+                 rule_only: bool = False):
+        self.range_sigma_m = range_sigma_m
+        self.nlos_power_threshold_db = nlos_power_threshold_db
+        self.nlos_weight = nlos_weight
+        self.nlos_classifier = nlos_classifier
+        self.nlos_model = nlos_model
+        self.rule_only = rule_only
+
+    def fit(self, survey):
+        if self.nlos_classifier not in NLOS_CLASSIFIERS:
+            raise ValueError(f"Expected nlos_classifier in {NLOS_CLASSIFIERS}, got {self.nlos_classifier!r}")
+        super().fit(survey)
+        if self.nlos_classifier == "diagnostics" and not self.rule_only:
+            from app.estimation.los_classifiers import DiagnosticsClassifier, NlosBiasModel
+
+            model = self.nlos_model
+            self.classifier_ = (DiagnosticsClassifier.from_dict(model["classifier"]) if model
+                                else DiagnosticsClassifier.default())
+            self.bias_model_ = (NlosBiasModel.from_dict(model["bias_correction"]) if model
+                                else NlosBiasModel.default())
+        return self
+
+    def predict(self, batch: RangeBatch) -> Estimate:
+        anchors = self._anchors(batch)
+        ranges, rx, fp = batch.ranges_m, batch.rx_power_dbm, batch.fp_power_dbm
+        window = batch.nlos_probability if np.isfinite(batch.nlos_probability).any() else None
+        common = dict(rx_power_dbm=rx, fp_power_dbm=fp, tag_height_m=batch.tag_height_m,
+                      range_sigma_m=self.range_sigma_m, power_threshold_db=self.nlos_power_threshold_db)
+        if self.rule_only:
+            fix = locate_uwb(anchors, ranges, nlos_weight=1.0, nlos_probability=window, **common)
+        elif self.nlos_classifier != "diagnostics":
+            # The rule, then NLOS ranges down-weighted: no assumption about this hardware's excess.
+            fix = locate_uwb(anchors, ranges, nlos_weight=self.nlos_weight, nlos_probability=window, **common)
+        else:
+            # The model trained on real labelled ranges, and its learned NLOS excess subtracted
+            # (both from the Kolakowski hardware: choose this where the anchors are alike).
+            from app.estimation.los_classifiers import nlos_bias_correction
+
+            p_nlos = self.classifier_.predict_proba(rx, fp, ranges)
+            corrected, weights = nlos_bias_correction(ranges, p_nlos, rx_power_dbm=rx, fp_power_dbm=fp,
+                                                      model=self.bias_model_)
+            fix = locate_uwb(anchors, ranges, nlos_weight=self.nlos_weight, nlos_probability=p_nlos,
+                             fallback_ranges_m=corrected,
+                             fallback_weights=np.where(np.isfinite(p_nlos), weights, 1.0), **common)
+        weak = "lss" if self.rule_only else "uwb_nlos"
+        labels = np.where(fix.los_only, "uwb", weak).astype(object)
+        return estimate_from_solution(fix.solution, fix.used_mask, fix.nlos_mask, labels, los_only=fix.los_only)

@@ -19,18 +19,21 @@ distribution (the "Error Ellipse" chapter); see ``variance_factor``.
 
 from __future__ import annotations
 
-import enum
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 
+from app.estimation.contract import Estimate, RangeBatch, SolveStatus, Survey
 from app.estimation.checks import as_anchors as _as_anchors
 from app.estimation.checks import as_per_report as _as_per_report
 from app.estimation.checks import as_ranges as _as_ranges
 from app.estimation.checks import check_positive as _check_positive
 
 __all__ = [
+    "LinearLeastSquares",
+    "RangeLeastSquares",
+    "WeightedCentroid",
     "SolveStatus",
     "RangeSolution",
     "llse",
@@ -48,15 +51,6 @@ _MIN_SPREAD_RATIO = 1e-3
 # "auto" solves in 3D only when the used anchors span more than this height.
 _MIN_Z_SPREAD_3D_M = 1.0
 _MIN_DISTANCE_M = 1e-12
-
-
-class SolveStatus(enum.IntEnum):
-    """Outcome of one fix (a status on the result, never an exception)."""
-
-    OK = 0
-    TOO_FEW_RANGES = 1
-    DEGENERATE_GEOMETRY = 2
-    NOT_CONVERGED = 3
 
 
 @dataclass(frozen=True)
@@ -994,3 +988,103 @@ def weighted_centroid(
     total = w.sum(axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
         return (w @ anchors) / total[:, None]
+
+
+# --------------------------------------------------------------------------- the methods
+
+
+def estimate_from_solution(sol: RangeSolution, used_mask: np.ndarray, nlos_mask: np.ndarray, labels,
+                           *, los_only: np.ndarray | None = None, quality: dict | None = None) -> Estimate:
+    """A :class:`RangeSolution` in the core's one result shape (NOT_CONVERGED rows fail)."""
+    ok = sol.status == SolveStatus.OK
+    position = np.where(ok[:, None], sol.position_m, np.nan)
+    covariance = np.where(ok[:, None, None], sol.covariance_m2[:, :2, :2], np.nan)
+    n = ok.size
+    return Estimate(
+        position_m=position, covariance_m2=covariance, status=sol.status.astype(np.int8),
+        method=np.broadcast_to(np.asarray(labels, dtype=object), (n,)).copy(),
+        used_mask=used_mask & ok[:, None], nlos_mask=nlos_mask & ok[:, None],
+        los_only=np.zeros(n, dtype=bool) if los_only is None else los_only & ok,
+        quality={"gdop": sol.gdop, "residual_rms_m": sol.residual_rms_m} if quality is None else quality,
+    )
+
+
+class _RangingMethod:
+    """fit keeps the floor's anchors; nothing else to learn."""
+
+    kind = "uwb"
+    requires_survey = False
+
+    def fit(self, survey: Survey):
+        self.anchor_positions_m_ = _as_anchors(survey.anchor_positions_m)
+        return self
+
+    def get_params(self) -> dict:
+        from app.estimation.contract import get_params
+
+        return get_params(self)
+
+    def _anchors(self, batch: RangeBatch) -> np.ndarray:
+        if not hasattr(self, "anchor_positions_m_"):
+            raise ValueError(f"Expected a fitted {type(self).__name__}: call fit before predict")
+        _as_ranges(batch.ranges_m, self.anchor_positions_m_.shape[0])
+        return self.anchor_positions_m_
+
+
+class RangeLeastSquares(_RangingMethod):
+    """``lss``: plain range least squares on every range, no screen (seed 001's LSS; seed 000
+    eq. 2), by :func:`solve_ranges`. range_sigma_m : the unit-weight range sigma (m)."""
+
+    def __init__(self, *, range_sigma_m: float = 0.05):
+        self.range_sigma_m = range_sigma_m
+
+    def predict(self, batch: RangeBatch) -> Estimate:
+        anchors = self._anchors(batch)
+        sol = solve_ranges(anchors, batch.ranges_m, tag_height_m=batch.tag_height_m,
+                           range_sigma_m=self.range_sigma_m)
+        valid = np.isfinite(batch.ranges_m)
+        return estimate_from_solution(sol, valid, np.zeros_like(valid), "lss")
+
+
+class LinearLeastSquares(_RangingMethod):
+    """``llse``: linearised least squares only (seed 003 eqs. 5-11), its covariance the CRLB
+    at the fix (isotropic, sigma = ``range_sigma_m``)."""
+
+    def __init__(self, *, range_sigma_m: float = 0.05):
+        self.range_sigma_m = range_sigma_m
+
+    def predict(self, batch: RangeBatch) -> Estimate:
+        from app.estimation.fusion import isotropic_covariance
+
+        anchors = self._anchors(batch)
+        position, status = llse(anchors, batch.ranges_m, tag_height_m=batch.tag_height_m)
+        valid = np.isfinite(batch.ranges_m)
+        ok = status == SolveStatus.OK
+        sigma = crlb_rmse_2d(anchors, np.where(ok[:, None], position, 0.0), range_sigma_m=self.range_sigma_m,
+                             mask=valid)
+        covariance = np.where(ok[:, None, None], isotropic_covariance(sigma), np.nan)
+        n = ok.size
+        return Estimate(position_m=position, covariance_m2=covariance, status=status.astype(np.int8),
+                        method=np.full(n, "llse", dtype=object), used_mask=valid & ok[:, None],
+                        nlos_mask=np.zeros_like(valid), los_only=np.zeros(n, dtype=bool))
+
+
+class WeightedCentroid(_RangingMethod):
+    """``wce``: weighted centroid of the measured anchors, ``1 / d^exponent`` weights (seed 003
+    eq. 18; range-free, so no covariance); z is the tag height."""
+
+    def __init__(self, *, exponent: float = 1.0):
+        self.exponent = exponent
+
+    def predict(self, batch: RangeBatch) -> Estimate:
+        anchors = self._anchors(batch)
+        position = weighted_centroid(anchors, batch.ranges_m, exponent=self.exponent)
+        valid = np.isfinite(batch.ranges_m)
+        ok = valid.any(axis=1)
+        position = np.where(ok[:, None], position, np.nan)
+        position[:, 2] = np.nan
+        n = ok.size
+        return Estimate(position_m=position, covariance_m2=np.full((n, 2, 2), np.nan),
+                        status=np.where(ok, SolveStatus.OK, SolveStatus.TOO_FEW_RANGES).astype(np.int8),
+                        method=np.full(n, "wce", dtype=object), used_mask=valid, nlos_mask=np.zeros_like(valid),
+                        los_only=np.zeros(n, dtype=bool))

@@ -46,9 +46,11 @@ import numpy as np
 from scipy import sparse
 
 from app.estimation.checks import as_rss
+from app.estimation.contract import Estimate, ScanBatch, SolveStatus, Survey
 
 __all__ = [
     "DEFAULT_SELECTION_GRID",
+    "WifiLocator",
     "WifiEstimate",
     "WifiKnn",
     "represent_rss",
@@ -829,3 +831,81 @@ def _score_row(est: WifiEstimate, truth_pos, truth_floor, penalty_m: float, para
         "floor_hit_rate": float(1.0 - miss.mean()),
         "failed_rate": float(1.0 - ok.mean()),
     }
+
+
+# --------------------------------------------------------------------------- the method
+
+#: Below this many scans a cross-validated choice of k / metric / representation is noise.
+MIN_SCANS_TO_SELECT = 60
+#: k where the survey is too small to choose one and none is set.
+DEFAULT_NEIGHBORS = 3
+
+
+def scan_groups(survey: Survey) -> np.ndarray:
+    """Each survey scan's reference point: its rp_id, else its floor and position."""
+    return np.array([rp if rp is not None else f"{floor}:{x:.2f}:{y:.2f}"
+                     for rp, floor, (x, y) in zip(survey.scan_rp_ids.tolist(), survey.scan_floors.tolist(),
+                                                  survey.scan_positions_m.tolist())], dtype=object)
+
+
+class WifiLocator:
+    """``wifi``: weighted kNN on the site's survey scans with a floor vote (:class:`WifiKnn`).
+
+    wifi_neighbors : int or None. None: with at least ``MIN_SCANS_TO_SELECT`` scans, k,
+        metric, representation and weighting are chosen by grouped cross-validation on the
+        survey (:func:`select_wifi_knn`); with fewer, k = 3 on the defaults. An int fixes k
+        (the cross-validation still chooses the rest).
+    Covariance: isotropic from the neighbours' weighted spread (``WifiEstimate.accuracy_m``).
+    NO_SIGNAL where nothing in common was heard; NOT_FITTED without scans or APs.
+    """
+
+    kind = "wifi"
+    requires_survey = True
+
+    def __init__(self, *, wifi_neighbors: int | None = None):
+        self.wifi_neighbors = wifi_neighbors
+
+    def get_params(self) -> dict:
+        return {"wifi_neighbors": self.wifi_neighbors}
+
+    def fit(self, survey: Survey) -> "WifiLocator":
+        k = self.wifi_neighbors
+        if k is not None and int(k) < 1:
+            raise ValueError(f"Expected wifi_neighbors >= 1 or None, got {k}")
+        self.n_aps_ = survey.rss_dbm.shape[1]
+        self.knn_, self.selection_ = None, None
+        f = survey.n_scans
+        if f == 0 or self.n_aps_ == 0:
+            return self
+        if f >= MIN_SCANS_TO_SELECT:
+            # Scans of one reference point stay together in the folds.
+            candidates = None if k is None else {"n_neighbors": (int(k),)}
+            self.knn_, self.selection_ = select_wifi_knn(
+                survey.rss_dbm, survey.scan_positions_m, survey.scan_floors, groups=scan_groups(survey),
+                candidates=candidates, rng=0)
+        else:
+            self.knn_ = WifiKnn(n_neighbors=min(int(k or DEFAULT_NEIGHBORS), f)).fit(
+                survey.rss_dbm, survey.scan_positions_m, survey.scan_floors)
+        return self
+
+    def predict(self, batch: ScanBatch) -> Estimate:
+        from app.estimation.fusion import isotropic_covariance
+
+        if not hasattr(self, "n_aps_"):
+            raise ValueError("Expected a fitted WifiLocator: call fit before predict")
+        rss = as_rss(batch.rss_dbm, self.n_aps_)
+        n, a = rss.shape
+        if self.knn_ is None:
+            return Estimate.failed(n, a, SolveStatus.NOT_FITTED, label="wifi")
+        estimate = self.knn_.predict(rss)
+        ok = estimate.status == 0
+        heard = np.isfinite(rss)
+        position = np.column_stack([estimate.position_m, np.full(n, np.nan)])
+        return Estimate(
+            position_m=np.where(ok[:, None], position, np.nan),
+            covariance_m2=np.where(ok[:, None, None], isotropic_covariance(estimate.accuracy_m), np.nan),
+            status=np.where(ok, SolveStatus.OK, SolveStatus.NO_SIGNAL).astype(np.int8),
+            method=np.full(n, "wifi", dtype=object), used_mask=heard & ok[:, None], nlos_mask=np.zeros_like(heard),
+            los_only=np.zeros(n, dtype=bool), floor=np.where(ok, estimate.floor, None).astype(object),
+            quality={"aps_heard": heard.sum(axis=1).astype(float)},
+        )

@@ -27,9 +27,12 @@ from typing import NamedTuple
 import numpy as np
 
 from app.estimation.checks import as_rss
+from app.estimation.contract import Estimate, ScanBatch, SolveStatus, Survey
 from app.estimation.wifi import WifiKnn, represent_rss
 
 __all__ = [
+    "RP_CLASSIFIERS",
+    "RpLocator",
     "GaussianRpClassifier",
     "KnnRpClassifier",
     "MlpRpClassifier",
@@ -507,3 +510,101 @@ def choose_tau(
         "wifi_fraction": float(select_wifi_or_uwb(acc, los, tau=tau).mean()),
         "curve": curve,
     }
+
+
+def leave_one_out_rp_accuracy(predicted: np.ndarray, correct: np.ndarray) -> np.ndarray:
+    """Each scan's predicted-RP accuracy (eq. 1 "by predicted") counted without the scan
+    itself, NaN where no other scan was predicted as that RP: with a few scans per RP the
+    accuracy counted with the scan rewards exactly the scans it was right on, and a tau chosen
+    on it would trust WiFi too much.
+
+    predicted : (n,) object RP ids (out-of-fold); correct : (n,) bool. Returns (n,) float.
+    """
+    totals: dict = {}
+    for rp, ok in zip(predicted.tolist(), correct.tolist()):
+        n, right = totals.get(rp, (0, 0))
+        totals[rp] = (n + 1, right + int(ok))
+    out = np.full(len(predicted), np.nan)
+    for i, (rp, ok) in enumerate(zip(predicted.tolist(), correct.tolist())):
+        n, right = totals[rp]
+        if n > 1:
+            out[i] = (right - int(ok)) / (n - 1)
+    return out
+
+
+# --------------------------------------------------------------------------- the methods
+
+#: Reference-point classifiers by name (seed 001's DNN, a kNN vote, seed 002's Gaussian ML).
+RP_CLASSIFIERS = {"dnn": MlpRpClassifier, "knn": KnnRpClassifier, "gauss": GaussianRpClassifier}
+
+
+class RpLocator:
+    """``wifi_dnn``, ``wifi_rp_knn``, ``wifi_gauss``: a scan classified to a reference point
+    (seed 001), positioned there.
+
+    classifier : "dnn", "knn" or "gauss" (:data:`RP_CLASSIFIERS`).
+    min_accuracy_m : the spread of a point classifier that is always right (m).
+    Covariance: isotropic with sigma = ``min_accuracy_m / max(acc, 0.1)`` where acc is the
+    predicted RP's out-of-fold accuracy (eq. 1 by predicted; a point right 90 % of the time
+    is believed within about a grid step), ``3 min_accuracy_m`` where unknown.
+    Quality: ``rp_id``, ``rp_accuracy`` (what seed 001's selection compares with tau),
+    ``confidence``. Learned: ``classifier_``, ``rp_accuracy_`` {rp: acc}, ``out_of_fold_``
+    (:func:`cross_val_predict_rp` on the survey, 3 folds), ``scan_rp_ids_``.
+    NO_SIGNAL where nothing was heard; NOT_FITTED with fewer than 2 reference points.
+    """
+
+    kind = "wifi"
+    requires_survey = True
+
+    def __init__(self, *, classifier: str = "dnn", min_accuracy_m: float = 1.0):
+        self.classifier = classifier
+        self.min_accuracy_m = min_accuracy_m
+
+    def get_params(self) -> dict:
+        return {"classifier": self.classifier, "min_accuracy_m": self.min_accuracy_m}
+
+    def fit(self, survey: Survey) -> "RpLocator":
+        from app.estimation.wifi import scan_groups
+
+        if self.classifier not in RP_CLASSIFIERS:
+            raise ValueError(f"Expected classifier in {sorted(RP_CLASSIFIERS)}, got {self.classifier!r}")
+        self.n_aps_ = survey.rss_dbm.shape[1]
+        self.classifier_ = None
+        labels = scan_groups(survey)
+        self.scan_rp_ids_ = labels
+        if survey.n_scans == 0 or self.n_aps_ == 0 or len(set(labels.tolist())) < 2:
+            return self
+        factory = RP_CLASSIFIERS[self.classifier]
+        self.classifier_ = factory().fit(survey.rss_dbm, labels, survey.scan_positions_m, survey.scan_floors)
+        self.out_of_fold_ = cross_val_predict_rp(factory, survey.rss_dbm, labels, folds=3, rng=0,
+                                                 positions_m=survey.scan_positions_m, floors=survey.scan_floors)
+        self.rp_accuracy_ = rp_accuracy_by_cv(factory, survey.rss_dbm, labels, by="predicted",
+                                              predictions=self.out_of_fold_)
+        return self
+
+    def predict(self, batch: ScanBatch) -> Estimate:
+        from app.estimation.fusion import isotropic_covariance
+
+        if not hasattr(self, "n_aps_"):
+            raise ValueError("Expected a fitted RpLocator: call fit before predict")
+        rss = as_rss(batch.rss_dbm, self.n_aps_)
+        n, a = rss.shape
+        if self.classifier_ is None:
+            return Estimate.failed(n, a, SolveStatus.NOT_FITTED, label="wifi")
+        heard = np.isfinite(rss)
+        ok = heard.any(axis=1)
+        prediction = self.classifier_.predict_rp(rss)
+        rp = self.classifier_.rp_ids_[prediction.rp_index]
+        accuracy = np.array([self.rp_accuracy_.get(r, np.nan) for r in rp.tolist()], dtype=float)
+        spread = float(self.min_accuracy_m)
+        sigma = np.where(np.isfinite(accuracy), spread / np.maximum(np.nan_to_num(accuracy), 0.1), 3.0 * spread)
+        position = np.column_stack([prediction.position_m, np.full(n, np.nan)])
+        return Estimate(
+            position_m=np.where(ok[:, None], position, np.nan),
+            covariance_m2=np.where(ok[:, None, None], isotropic_covariance(sigma), np.nan),
+            status=np.where(ok, SolveStatus.OK, SolveStatus.NO_SIGNAL).astype(np.int8),
+            method=np.full(n, "wifi", dtype=object), used_mask=heard, nlos_mask=np.zeros_like(heard),
+            los_only=np.zeros(n, dtype=bool), floor=np.where(ok, prediction.floor, None).astype(object),
+            quality={"rp_id": np.array([str(r) for r in rp.tolist()], dtype=object),
+                     "rp_accuracy": accuracy, "confidence": prediction.confidence.astype(float)},
+        )

@@ -35,7 +35,11 @@ __all__ = [
     "NlosBiasModel",
     "PARAMETERS_FORMAT",
     "WindowStatisticsSvm",
+    "SVM_WINDOW",
+    "NLOS_LABEL_EXCESS_M",
+    "MIN_SVM_WINDOWS",
     "load_shipped_parameters",
+    "survey_windows",
     "nlos_bias_correction",
 ]
 
@@ -114,6 +118,39 @@ def _sigmoid(z: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------
 # Seed 001: window statistics + one SVM per anchor
 # --------------------------------------------------------------------------------------
+
+
+#: Seed 001's windows: k ranges per window (METHODS.md: "statistics of 10 ranges"), and the
+#: label of a surveyed window: NLOS when its mean exceeds the true distance by more than
+#: this (twice seed 000's ~15 cm through-wall excess: a bias that hurts a fix). Fewer
+#: labelled windows than ``MIN_SVM_WINDOWS`` train nothing.
+SVM_WINDOW = 10
+NLOS_LABEL_EXCESS_M = 0.3
+MIN_SVM_WINDOWS = 20
+
+
+def survey_windows(samples_m: list[np.ndarray], true_distance_m: np.ndarray, *, window: int = SVM_WINDOW,
+                   excess_m: float = NLOS_LABEL_EXCESS_M) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Labelled windows of surveyed links (seed 001's offline phase).
+
+    samples_m : list of (k_i,) arrays, the successive ranges of one anchor-tag link at a
+        known point; a link gives floor(k_i / window) consecutive windows, shorter ones none.
+    true_distance_m : (links,) float, the anchor's distance from the known point.
+
+    Returns (w, window) ranges, (w,) NLOS labels (window mean - true distance > excess_m)
+    and (w,) the link of each window.
+    """
+    windows, labels, links = [], [], []
+    for link, (samples, true_m) in enumerate(zip(samples_m, np.asarray(true_distance_m, dtype=float).tolist())):
+        samples = np.asarray(samples, dtype=float)
+        for start in range(0, samples.size - window + 1, window):
+            chunk = samples[start:start + window]
+            windows.append(chunk)
+            labels.append(chunk.mean() - true_m > excess_m)
+            links.append(link)
+    if not windows:
+        return np.zeros((0, window)), np.zeros(0, dtype=bool), np.zeros(0, dtype=np.int64)
+    return np.array(windows), np.array(labels), np.array(links, dtype=np.int64)
 
 
 class WindowStatisticsSvm:

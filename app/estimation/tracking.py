@@ -284,8 +284,15 @@ class PositionTracker:
         ids = _as_ids(track_ids)
         n = len(ids)
         t = _as_times(t_s, n)
-        z = np.asarray(z_m, dtype=float)
-        R = np.asarray(R_m2, dtype=float)
+        z, R = self._check_fixes(np.asarray(z_m, dtype=float), np.asarray(R_m2, dtype=float), n)
+        slots = self._slots_for(ids)
+        out = _Output(n)
+        for idx in _order_rounds(slots, t):
+            self._fix_round(idx, slots[idx], t[idx], z[idx], R[idx], out)
+        return out.result()
+
+    @staticmethod
+    def _check_fixes(z: np.ndarray, R: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
         if z.shape != (n, 2):
             raise ValueError(f"Expected z_m of shape ({n}, 2), got {z.shape}")
         if R.shape != (n, 2, 2):
@@ -297,32 +304,7 @@ class PositionTracker:
         if not ((R[:, 0, 0] > 0).all() and (det > 0).all()
                 and (asym <= 1e-9 * (R[:, 0, 0] + R[:, 1, 1])).all()):
             raise ValueError("Expected symmetric positive definite R_m2")
-        slots = self._slots_for(ids)
-        out = _Output(n)
-        H = np.zeros((1, 2, _N))
-        H[0, 0, 0] = H[0, 1, 1] = 1.0  # H = [I 0]: a fix does not see the range offset
-        for idx in _order_rounds(slots, t):
-            s, ti, zi, Ri = slots[idx], t[idx], z[idx], R[idx]
-            dt = ti - self._t[s]
-            tracking = self._status[s] == _TRACKING
-            stale = tracking & (dt < 0)
-            start = ~tracking | (dt > self.settings.max_gap_s)
-            run = ~stale & ~start
-            if run.any():
-                r = np.flatnonzero(run)
-                sr = s[r]
-                x, P = _predict(self._x[sr], self._P[sr], dt[r], self.settings)
-                y = zi[r] - x[:, :2]  # y = z - H x
-                xu, Pu, d2 = _kalman_update(x, P, y, np.broadcast_to(H, (r.size, 2, _N)), Ri[r])
-                accept, restart = self._gate(sr, xu, Pu, x, P, ti[r], d2, self._gate_fix)
-                out.mahalanobis[idx[r]] = d2
-                out.accepted[idx[r]] = accept
-                start[r[restart]] = True  # restarted from this fix below
-            if start.any():
-                self._start_from_fix(s[start], ti[start], zi[start], Ri[start])
-                out.accepted[idx[start]] = True
-            out.fill(idx, self._x[s], self._P[s])
-        return out.result()
+        return z, R
 
     def update_range(
         self,
@@ -370,37 +352,118 @@ class PositionTracker:
         slots = self._slots_for(ids)
         out = _Output(n)
         for idx in _order_rounds(slots, t):
-            s, ti = slots[idx], t[idx]
-            dt = ti - self._t[s]
-            tracking = self._status[s] == _TRACKING
-            stale = tracking & (dt < 0)
-            gap = tracking & (dt > self.settings.max_gap_s)
-            self._status[s[gap]] = _PENDING
-            run = tracking & ~stale & ~gap
-            if run.any():
-                r = np.flatnonzero(run)
-                sr, ir = s[r], idx[r]
-                x, P = _predict(self._x[sr], self._P[sr], dt[r], self.settings)
-                diff = np.column_stack([x[:, 0] - a[ir, 0], x[:, 1] - a[ir, 1], h[ir] - a[ir, 2]])
-                dist = np.maximum(np.linalg.norm(diff, axis=1), _MIN_RANGE_M)
-                H = np.zeros((r.size, 1, _N))
-                H[:, 0, :2] = diff[:, :2] / dist[:, None]  # H = dh/dx at the prediction
-                H[:, 0, _B] = 1.0
-                y = (d[ir] - dist - x[:, _B])[:, None]  # y = z - h(x), h = ||p - a|| + b
-                xu, Pu, d2 = _kalman_update(x, P, y, H, (sig[ir] ** 2)[:, None, None])
-                accept, restart = self._gate(sr, xu, Pu, x, P, ti[r], d2, self._gate_range)
-                out.mahalanobis[ir] = d2
-                out.accepted[ir] = accept
-                self._status[sr[restart]] = _PENDING
-                for slot in sr[restart]:
-                    self._pending[int(slot)] = {}
-            # Tracks without a state: collect this range, start when enough anchors.
-            for k in np.flatnonzero(self._status[s] == _PENDING):
-                i = int(idx[k])
-                out.accepted[i] = self._collect_range(int(s[k]), t[i], a[i], d[i], sig[i], h[i])
-            ok = self._status[s] == _TRACKING
-            out.fill(idx[ok], self._x[s[ok]], self._P[s[ok]])
+            self._range_round(idx, slots[idx], t, a, d, sig, h, out)
         return out.result()
+
+    def update_mixed(
+        self,
+        track_ids: Sequence[str],
+        t_s: np.ndarray,
+        is_range: np.ndarray,
+        *,
+        z_m: np.ndarray,
+        R_m2: np.ndarray,
+        anchor_positions_m: np.ndarray,
+        ranges_m: np.ndarray,
+        range_sigma_m: np.ndarray | float,
+        tag_height_m: float | np.ndarray = 1.0,
+    ) -> TrackUpdate:
+        """One time-ordered stream mixing position fixes and single ranges: each track's
+        inputs are applied in time order whatever their kind (inputs of equal time in input
+        order), as :meth:`update` and :meth:`update_range` one input at a time would.
+
+        is_range : (n,) bool, which inputs are ranges. Fix rows of ``z_m`` (n, 2) and
+        ``R_m2`` (n, 2, 2) and range rows of ``anchor_positions_m`` (n, 3), ``ranges_m``
+        (n,), ``range_sigma_m`` and ``tag_height_m`` are read; the others may hold anything
+        finite (zeros; an identity R).
+        """
+        ids = _as_ids(track_ids)
+        n = len(ids)
+        t = _as_times(t_s, n)
+        kind = np.asarray(is_range, dtype=bool).reshape(-1)
+        if kind.shape != (n,):
+            raise ValueError(f"Expected is_range of shape ({n},), got {kind.shape}")
+        z, R = self._check_fixes(np.asarray(z_m, dtype=float)[~kind], np.asarray(R_m2, dtype=float)[~kind],
+                                 int((~kind).sum()))
+        zf = np.zeros((n, 2))
+        Rf = np.broadcast_to(np.eye(2), (n, 2, 2)).copy()
+        zf[~kind], Rf[~kind] = z, R
+        a = np.asarray(anchor_positions_m, dtype=float)
+        if a.shape != (n, 3) or not np.isfinite(a[kind]).all():
+            raise ValueError(f"Expected finite anchor_positions_m of shape ({n}, 3), got {a.shape}")
+        d = _as_per_input(np.where(kind, ranges_m, 0.0), n, "ranges_m", positive=False)
+        if (d < 0).any():
+            raise ValueError(f"Expected non-negative ranges_m, got minimum {d.min()}")
+        sig = _as_per_input(np.where(kind, range_sigma_m, 1.0), n, "range_sigma_m", positive=True)
+        h = _as_per_input(tag_height_m, n, "tag_height_m", positive=False)
+        slots = self._slots_for(ids)
+        out = _Output(n)
+        for idx in _order_rounds(slots, t):
+            ranged = kind[idx]
+            if (~ranged).any():
+                fix = idx[~ranged]
+                self._fix_round(fix, slots[fix], t[fix], zf[fix], Rf[fix], out)
+            if ranged.any():
+                rng = idx[ranged]
+                self._range_round(rng, slots[rng], t, a, d, sig, h, out)
+        return out.result()
+
+    def _fix_round(self, idx, s, ti, zi, Ri, out) -> None:
+        """One round of fixes (distinct tracks)."""
+        H = np.zeros((1, 2, _N))
+        H[0, 0, 0] = H[0, 1, 1] = 1.0  # H = [I 0]: a fix does not see the range offset
+        dt = ti - self._t[s]
+        tracking = self._status[s] == _TRACKING
+        stale = tracking & (dt < 0)
+        start = ~tracking | (dt > self.settings.max_gap_s)
+        run = ~stale & ~start
+        if run.any():
+            r = np.flatnonzero(run)
+            sr = s[r]
+            x, P = _predict(self._x[sr], self._P[sr], dt[r], self.settings)
+            y = zi[r] - x[:, :2]  # y = z - H x
+            xu, Pu, d2 = _kalman_update(x, P, y, np.broadcast_to(H, (r.size, 2, _N)), Ri[r])
+            accept, restart = self._gate(sr, xu, Pu, x, P, ti[r], d2, self._gate_fix)
+            out.mahalanobis[idx[r]] = d2
+            out.accepted[idx[r]] = accept
+            start[r[restart]] = True  # restarted from this fix below
+        if start.any():
+            self._start_from_fix(s[start], ti[start], zi[start], Ri[start])
+            out.accepted[idx[start]] = True
+        out.fill(idx, self._x[s], self._P[s])
+
+    def _range_round(self, idx, s, t, a, d, sig, h, out) -> None:
+        """One round of single ranges (distinct tracks); t, a, d, sig, h indexed by input."""
+        ti = t[idx]
+        dt = ti - self._t[s]
+        tracking = self._status[s] == _TRACKING
+        stale = tracking & (dt < 0)
+        gap = tracking & (dt > self.settings.max_gap_s)
+        self._status[s[gap]] = _PENDING
+        run = tracking & ~stale & ~gap
+        if run.any():
+            r = np.flatnonzero(run)
+            sr, ir = s[r], idx[r]
+            x, P = _predict(self._x[sr], self._P[sr], dt[r], self.settings)
+            diff = np.column_stack([x[:, 0] - a[ir, 0], x[:, 1] - a[ir, 1], h[ir] - a[ir, 2]])
+            dist = np.maximum(np.linalg.norm(diff, axis=1), _MIN_RANGE_M)
+            H = np.zeros((r.size, 1, _N))
+            H[:, 0, :2] = diff[:, :2] / dist[:, None]  # H = dh/dx at the prediction
+            H[:, 0, _B] = 1.0
+            y = (d[ir] - dist - x[:, _B])[:, None]  # y = z - h(x), h = ||p - a|| + b
+            xu, Pu, d2 = _kalman_update(x, P, y, H, (sig[ir] ** 2)[:, None, None])
+            accept, restart = self._gate(sr, xu, Pu, x, P, ti[r], d2, self._gate_range)
+            out.mahalanobis[ir] = d2
+            out.accepted[ir] = accept
+            self._status[sr[restart]] = _PENDING
+            for slot in sr[restart]:
+                self._pending[int(slot)] = {}
+        # Tracks without a state: collect this range, start when enough anchors.
+        for k in np.flatnonzero(self._status[s] == _PENDING):
+            i = int(idx[k])
+            out.accepted[i] = self._collect_range(int(s[k]), t[i], a[i], d[i], sig[i], h[i])
+        ok = self._status[s] == _TRACKING
+        out.fill(idx[ok], self._x[s[ok]], self._P[s[ok]])
 
     def forget(self, track_id) -> None:
         """Drop a track (no error if unknown)."""

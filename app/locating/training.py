@@ -1,0 +1,290 @@
+"""Fitting a site's survey models beside locating, and swapping them in whole.
+
+``train_site`` fits, from a site's survey rows (plain dicts), every survey-dependent
+estimator the given methods name (:mod:`app.estimation.methods`), seed 001's window SVMs
+and, for ``selection``, the threshold tau, into one immutable :class:`TrainedModels`.
+:class:`Trainer` runs it on a background thread: the engine keeps locating with the site's
+previous models (``SiteModel.trained``) until the new ones are assigned in one step; a fit
+that raises leaves the previous models serving and its reason in the status.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Iterable, Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from app.estimation.contract import RangeBatch
+from app.estimation.los_classifiers import MIN_SVM_WINDOWS, SVM_WINDOW, WindowStatisticsSvm, survey_windows
+from app.estimation.methods import ESTIMATORS, METHODS, build
+from app.estimation.wifi_models import choose_tau, leave_one_out_rp_accuracy
+from app.locating.site_model import SiteModel
+
+# Seed 001 leaves tau open; this is the threshold where a site's survey cannot choose one.
+DEFAULT_SELECTION_TAU = 0.8
+# Fewer paired survey scans than this choose nothing.
+MIN_TAU_PAIRS = 10
+
+
+@dataclass(frozen=True)
+class TrainedModels:
+    """Everything fitted from one site version's survey (replaced whole, never edited).
+
+    estimators : {(estimator name, floor id or None for WiFi): fitted estimator}
+    window_svm : seed 001's per-anchor SVMs, or None (no surveyed windows)
+    selection_tau : {"tau", "source", ...} for ``selection`` (None when not asked for)
+    """
+
+    site_version: int
+    geometry_key: tuple
+    estimators: Mapping[tuple[str, str | None], object]
+    window_svm: WindowStatisticsSvm | None
+    selection_tau: dict | None
+    survey_lines: Mapping[str, int]
+    methods: frozenset[str]
+    fitted_at: float
+    info: Mapping = field(default_factory=dict)
+
+
+def survey_estimators(methods: Iterable[str]) -> list[str]:
+    """The estimators of ``methods`` that learn from a survey, in registry order."""
+    wanted = {name for method in methods for name in METHODS[method].estimators}
+    return [name for name, spec in ESTIMATORS.items() if name in wanted and spec.requires_survey]
+
+
+def located_ranges(rows: list[dict]) -> list[dict]:
+    """Survey rows in the ranges form at a known position (seed 001's UWB offline phase)."""
+    return [r for r in rows if r.get("ranges") and r.get("x_m") is not None and r.get("y_m") is not None]
+
+
+def train_site(site: SiteModel, wifi_rows: list[dict], uwb_rows: list[dict], *, settings,
+               methods: Iterable[str]) -> TrainedModels:
+    """Fit ``site``'s survey models for ``methods`` (``settings``: the engine's
+    :class:`~app.locating.engine.EngineSettings`; its fields reach every estimator that takes
+    an argument of that name, and its ``default_tag_height_m`` is the surveying tag's height)."""
+    methods = frozenset(methods)
+    params = settings.estimator_settings()
+    height = settings.default_tag_height_m
+    estimators: dict[tuple[str, str | None], object] = {}
+    info: dict = {}
+    wifi_survey = site.wifi_survey(wifi_rows, tag_height_m=height)
+    floor_surveys = {floor_id: site.floor_survey(floor, uwb_rows, tag_height_m=height)
+                     for floor_id, floor in site.floors.items()}
+    for name in survey_estimators(methods):
+        if ESTIMATORS[name].kind == "wifi":
+            estimators[(name, None)] = build(name, params).fit(wifi_survey)
+            selection = getattr(estimators[(name, None)], "selection_", None)
+            if selection is not None:
+                info["wifi_selection"] = selection
+            continue
+        for floor_id, survey in floor_surveys.items():
+            if survey.anchor_positions_m.shape[0]:
+                estimators[(name, floor_id)] = build(name, params).fit(survey)
+    located = located_ranges(uwb_rows)
+    svm = fit_window_svm(site, located, tag_height_m=height, info=info)
+    trained = TrainedModels(
+        site_version=site.version, geometry_key=site.geometry_key(), estimators=estimators, window_svm=svm,
+        selection_tau=None, survey_lines={"wifi": len(wifi_rows), "uwb": len(uwb_rows)}, methods=methods,
+        fitted_at=time.time(), info=info,
+    )
+    if "selection" in methods:
+        tau = ({"tau": float(settings.selection_tau), "source": "setting"} if settings.selection_tau is not None
+               else survey_tau(site, trained, located, settings))
+        trained = TrainedModels(**{**trained.__dict__, "selection_tau": tau})
+    return trained
+
+
+def fit_window_svm(site: SiteModel, located: list[dict], *, tag_height_m: float, info: dict):
+    """Seed 001's offline phase: one SVM per anchor on the survey's labelled windows."""
+    samples, true_m, anchors = [], [], []
+    for row in located:
+        tag = np.array([row["x_m"], row["y_m"], tag_height_m])
+        for r in row["ranges"]:
+            where = site.anchor_floor.get(r["anchor_id"])
+            if where is None or len(r.get("samples_m") or ()) < SVM_WINDOW:
+                continue
+            anchor = site.floors[where[0]].anchor_positions_m[where[1]]
+            samples.append(np.asarray(r["samples_m"], dtype=float))
+            true_m.append(float(np.linalg.norm(anchor - tag)))
+            anchors.append(r["anchor_id"])
+    windows, labels, links = survey_windows(samples, np.array(true_m))
+    if len(windows) < MIN_SVM_WINDOWS:
+        return None
+    anchor_ids = np.array(anchors, dtype=str)[links]
+    svm = WindowStatisticsSvm(window=SVM_WINDOW).fit(windows, labels, anchor_ids)
+    info["window_svm"] = {"windows": int(len(windows)), "nlos_share": round(float(labels.mean()), 3),
+                          "anchors_with_own_svm": len(svm.models_)}
+    return svm
+
+
+def survey_tau(site: SiteModel, trained: TrainedModels, located: list[dict], settings) -> dict:
+    """Seed 001's threshold chosen on the survey (:func:`~app.estimation.wifi_models.choose_tau`):
+    every WiFi survey scan's out-of-fold DNN fix, paired with the Filtered_LSS fixes of the
+    located UWB survey reports at the same reference point. The UWB side is in-sample for the
+    window SVM (it trained on those windows), which flatters UWB and so errs towards trusting
+    WiFi less."""
+    default = {"tau": DEFAULT_SELECTION_TAU, "source": "default"}
+    rp = trained.estimators.get(("wifi_dnn", None))
+    if rp is None or rp.classifier_ is None or not located:
+        return default
+    uwb_at = _survey_uwb_by_point(site, trained, located, settings)
+    predicted = np.asarray(rp.out_of_fold_["predicted"], dtype=object)
+    accuracy = leave_one_out_rp_accuracy(predicted, predicted == rp.scan_rp_ids_)
+    positions = np.asarray(rp.out_of_fold_["position_m"])
+    truth = rp.scan_positions_m_
+    rows, los, e_uwb = [], [], []
+    for i, (x, y) in enumerate(truth.tolist()):
+        paired = uwb_at.get((round(x, 2), round(y, 2)))
+        if paired is None or (paired[1] >= 3 and not np.isfinite(paired[0])):
+            continue
+        rows.append(i)
+        e_uwb.append(paired[0])
+        los.append(paired[1])
+    if len(rows) < MIN_TAU_PAIRS:
+        return default
+    rows = np.asarray(rows)
+    e_wifi = np.linalg.norm(positions[rows] - truth[rows], axis=1)
+    tau, report = choose_tau(accuracy[rows], np.array(los), e_wifi, np.array(e_uwb))
+    return {"tau": tau, "source": "survey", "pairs": int(rows.size), "mean_error_m": report["mean_error_m"],
+            "wifi_fraction": report["wifi_fraction"], "curve": report["curve"]}
+
+
+def _survey_uwb_by_point(site: SiteModel, trained: TrainedModels, located: list[dict], settings) -> dict:
+    """Filtered_LSS on the located UWB survey reports: per surveyed point (x, y to the
+    centimetre) the mean horizontal error and the median LOS count."""
+    from app.locating.engine import window_screen
+
+    truth = np.array([[r["x_m"], r["y_m"]] for r in located], dtype=float)
+    error_m = np.full(len(located), np.nan)
+    los_count = np.zeros(len(located), dtype=int)
+    by_floor: dict[str, list[int]] = {}
+    for i, row in enumerate(located):
+        floors = [site.anchor_floor[r["anchor_id"]][0] for r in row["ranges"] if r["anchor_id"] in site.anchor_floor]
+        if floors:
+            values, counts = np.unique(floors, return_counts=True)
+            by_floor.setdefault(str(values[np.argmax(counts)]), []).append(i)
+    for floor_id, rows in by_floor.items():
+        floor = site.floors[floor_id]
+        n, m = len(rows), len(floor.anchor_ids)
+        ranges, rx, fp = (np.full((n, m), np.nan) for _ in range(3))
+        cells, windows = [], []
+        for k, i in enumerate(rows):
+            for r in located[i]["ranges"]:
+                where = site.anchor_floor.get(r["anchor_id"])
+                if where is None or where[0] != floor_id:
+                    continue
+                ranges[k, where[1]] = r["distance_m"]
+                rx[k, where[1]] = np.nan if r.get("rx_power_dbm") is None else r["rx_power_dbm"]
+                fp[k, where[1]] = np.nan if r.get("fp_power_dbm") is None else r["fp_power_dbm"]
+                samples = r.get("samples_m") or ()
+                if trained.window_svm is not None and len(samples) >= trained.window_svm.window:
+                    cells.append((k, where[1]))
+                    windows.append(samples[-trained.window_svm.window:])
+        p_window = np.full((n, m), np.nan)
+        if settings.nlos_classifier == "window_svm" and trained.window_svm is not None:
+            p_window, ranges = window_screen(trained.window_svm, floor, ranges, cells, windows)
+        estimator = build("filtered_lss", settings.estimator_settings()).fit(site.floor_survey(
+            floor, [], tag_height_m=settings.default_tag_height_m))
+        est = estimator.predict(RangeBatch.of(ranges, rx_power_dbm=rx, fp_power_dbm=fp,
+                                              tag_height_m=settings.default_tag_height_m, nlos_probability=p_window))
+        rows = np.asarray(rows)
+        error_m[rows] = np.linalg.norm(est.position_m[:, :2] - truth[rows], axis=1)
+        los_count[rows] = est.los_count
+    keys = [(round(float(x), 2), round(float(y), 2)) for x, y in truth]
+    out: dict[tuple[float, float], tuple[float, int]] = {}
+    for key in dict.fromkeys(keys):
+        at = np.array([k == key for k in keys])
+        finite = np.isfinite(error_m[at])
+        out[key] = (float(error_m[at][finite].mean()) if finite.any() else np.nan, int(np.median(los_count[at])))
+    return out
+
+
+# --------------------------------------------------------------------------- in the background
+
+
+@dataclass
+class ModelStatus:
+    """What ``GET /api/v1/sites/{site_id}/models`` serves for one site."""
+
+    state: str = "none"  # none (no survey) | training | ready | failed
+    version: int | None = None  # the site version being trained or last trained
+    reason: str | None = None
+    fitted_at: float | None = None
+    serving_version: int | None = None
+    survey_lines: dict = field(default_factory=lambda: {"wifi": 0, "uwb": 0})
+    methods: list[str] = field(default_factory=list)
+
+    def to_dict(self, site_id: str) -> dict:
+        from datetime import datetime, timezone
+
+        fitted = None if self.fitted_at is None else datetime.fromtimestamp(self.fitted_at, timezone.utc).isoformat()
+        return {"site_id": site_id, "status": self.state, "version": self.version, "reason": self.reason,
+                "fitted_at": fitted, "serving_version": self.serving_version, "survey_lines": dict(self.survey_lines),
+                "methods": list(self.methods)}
+
+
+class Trainer:
+    """One background thread that fits sites' survey models, newest request per site first
+    served; ``install(site, trained)`` is called with each result (on that thread)."""
+
+    def __init__(self, *, background: bool = True):
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="locus-training") if background else None
+        self._lock = threading.Lock()
+        self._status: dict[str, ModelStatus] = {}
+        self._jobs: dict[str, Future] = {}
+
+    def status(self, site_id: str) -> ModelStatus:
+        with self._lock:
+            return self._status.setdefault(site_id, ModelStatus())
+
+    def submit(self, site: SiteModel, job: Callable[[], TrainedModels | None],
+               install: Callable[[TrainedModels], None]) -> Future:
+        status = self.status(site.site_id)
+        with self._lock:
+            status.state, status.version, status.reason = "training", site.version, None
+
+        def run() -> TrainedModels | None:
+            try:
+                trained = job()
+            except Exception as exc:  # a failed fit never stops locating: the old models serve
+                with self._lock:
+                    if status.version == site.version:
+                        status.state, status.reason = "failed", f"{type(exc).__name__}: {exc}"
+                return None
+            with self._lock:
+                stale = status.version != site.version
+            if trained is not None and not stale:
+                install(trained)
+                with self._lock:
+                    status.state, status.fitted_at = "ready", trained.fitted_at
+                    status.serving_version = trained.site_version
+                    status.survey_lines = dict(trained.survey_lines)
+                    status.methods = sorted(trained.methods)
+            elif trained is None and not stale:
+                with self._lock:
+                    status.state = "none"
+            return trained
+
+        if self._pool is None:
+            future: Future = Future()
+            future.set_result(run())
+        else:
+            future = self._pool.submit(run)
+        with self._lock:
+            self._jobs[site.site_id] = future
+        return future
+
+    def wait(self, site_id: str, timeout_s: float | None = None) -> None:
+        """Block until the site's latest training has finished (tests, ``locus eval``)."""
+        with self._lock:
+            future = self._jobs.get(site_id)
+        if future is not None:
+            future.result(timeout=timeout_s)
+
+    def shutdown(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)

@@ -5,11 +5,11 @@ from __future__ import annotations
 from functools import lru_cache
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-#: How a range is judged LOS/NLOS (LOCUS_NLOS_CLASSIFIER, ``locus eval --nlos-classifier``).
-NLOS_CLASSIFIERS = ("rule", "diagnostics", "window_svm")
+#: How a range is judged LOS/NLOS (LOCUS_NLOS_CLASSIFIER, ``locus eval --nlos-classifier``): the core's vocabulary.
+from app.estimation.methods import METHODS, NLOS_CLASSIFIERS  # noqa: E402
 
 
 class Settings(BaseSettings):
@@ -54,7 +54,16 @@ class Settings(BaseSettings):
     nlos_weight: float = Field(default=0.1, gt=0.0, le=1.0, description="Weight of NLOS ranges when fewer than 3 are LOS.")
     max_distance_m: float = Field(default=300.0, gt=0.0, description="Distances above this are refused as absurd.")
     max_reports_per_request: int = Field(default=10_000, ge=1, description="Larger arrays get a 413.")
-    wifi_neighbors: int = Field(default=3, ge=1, description="k of the WiFi weighted kNN.")
+    wifi_neighbors: int | None = Field(
+        default=None, ge=1,
+        description="k of the WiFi weighted kNN; unset = chosen per site by cross-validation on its survey "
+                    "(3 below 60 survey scans). A value fixes k; cross-validation still chooses the metric.",
+    )
+    tag_idle_s: float = Field(
+        default=600.0, gt=0.0,
+        description="A tag silent for this long (in report time, so `locus eval` and the server agree) loses "
+                    "its per-tag state: track, zone, WiFi memory, range windows.",
+    )
     wifi_fallback_after_s: float = Field(
         default=2.0, ge=0.0, description="A WiFi scan yields a fix when the tag had no UWB fix for this long."
     )
@@ -70,6 +79,20 @@ class Settings(BaseSettings):
         default=1.0, ge=0.0, description="How often a worker re-reads a site's version to notice others' edits."
     )
     log_level: str = Field(default="info", description="uvicorn and Locus log level.")
+
+    @field_validator("method")
+    @classmethod
+    def _known_method(cls, value: str) -> str:
+        if value not in METHODS:
+            raise ValueError(f"expected one of {sorted(METHODS)}, got {value!r}")
+        return value
+
+    @field_validator("nlos_classifier")
+    @classmethod
+    def _known_classifier(cls, value: str) -> str:
+        if value not in NLOS_CLASSIFIERS:
+            raise ValueError(f"expected one of {list(NLOS_CLASSIFIERS)}, got {value!r}")
+        return value
 
 
 @lru_cache

@@ -13,7 +13,7 @@ from app.deployment import repository, service
 from app.deployment.schemas import COLLECTIONS, DeploymentDocument, EntityId, ImportResult, SiteSummary
 from app.errors import LocusError, NotFound
 from app.config import NLOS_CLASSIFIERS
-from app.locating.engine import METHODS
+from app.estimation.methods import METHODS
 
 router = APIRouter(prefix="/api/v1/sites", tags=["deployment"])
 MAX_FLOORPLAN_BYTES = 20 * 1024 * 1024

@@ -489,6 +489,12 @@ class PositionTracker:
         return float(self._x[slot, _B]), float(self._P[slot, _B, _B])
 
     @property
+    def n_slots(self) -> int:
+        """Storage rows held (tracks and free slots): stays flat while forgotten tracks'
+        slots are reused."""
+        return int(self._t.size)
+
+    @property
     def track_ids(self) -> list[str]:
         """Ids of the tracks held (initialised or collecting ranges)."""
         return list(self._slot)

@@ -572,6 +572,7 @@ class RpLocator:
         self.classifier_ = None
         labels = scan_groups(survey)
         self.scan_rp_ids_ = labels
+        self.scan_positions_m_ = survey.scan_positions_m
         if survey.n_scans == 0 or self.n_aps_ == 0 or len(set(labels.tolist())) < 2:
             return self
         factory = RP_CLASSIFIERS[self.classifier]

@@ -13,7 +13,7 @@ from app.evaluation.progress import ProgressBar
 from app.evaluation.report import write_report
 from app.evaluation.runner import evaluate
 from app.jsonl import read_jsonl
-from app.locating.engine import METHODS
+from app.estimation.methods import METHODS
 
 
 def format_table(summary: dict, *, method: str) -> str:

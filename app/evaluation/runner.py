@@ -22,10 +22,11 @@ from app.errors import LocusError, validation_errors
 from app.evaluation import metrics
 from app.ingestion.schemas import UwbReportIn, WifiScanIn
 from app.ingestion.service import uwb_reports, wifi_reports
-from app.locating.engine import LADDER, NOT_SCORED, Engine, EngineSettings
-from app.locating.reports import UwbReport, WifiScanReport
-from app.locating.reports import Fix
+from app.estimation.methods import METHODS
+from app.locating.engine import NOT_SCORED, Engine, EngineSettings
+from app.locating.reports import Fix, UwbReport, WifiScanReport
 from app.locating.site_model import SiteModel
+from app.locating.training import train_site
 from app.survey.service import parse_lines as parse_survey_lines
 
 TEST_KINDS = {"uwb": UwbReportIn, "wifi": WifiScanIn}
@@ -41,7 +42,10 @@ class EvalResult:
     point_rows: list[dict] = field(default_factory=list)
 
 
-def build_site(doc_json: dict, train_lines: list[dict], *, settings: Settings) -> tuple[DeploymentDocument, SiteModel]:
+def build_site(doc_json: dict, train_lines: list[dict], *, settings: Settings,
+               method: str = "auto") -> tuple[DeploymentDocument, SiteModel]:
+    """The site of a test file, its survey models for ``method`` trained (the same
+    ``train_site`` the server runs in the background; here it finishes before replaying)."""
     try:
         doc = DeploymentDocument.model_validate(doc_json)
     except ValidationError as exc:
@@ -54,8 +58,9 @@ def build_site(doc_json: dict, train_lines: list[dict], *, settings: Settings) -
                      "rp_id": r["rp_id"]} for r in wifi_rows]
     uwb_prints = [{"zone": r["zone_id"], "distances_m": r["distances_m"], "x_m": r["x_m"], "y_m": r["y_m"],
                    "ranges": r["ranges"]} for r in uwb_rows]
-    model = SiteModel.build(doc, wifi_fingerprints=fingerprints, uwb_fingerprints=uwb_prints,
-                            wifi_neighbors=settings.wifi_neighbors, default_tag_height_m=settings.default_tag_height_m)
+    model = SiteModel.from_deployment(doc.dump())
+    model.trained = train_site(model, fingerprints, uwb_prints, methods={method},
+                               settings=EngineSettings.from_settings(settings, method=method))
     return doc, model
 
 
@@ -96,7 +101,7 @@ def evaluate(
     progress: Callable[[int, int], None] | None = None,
 ) -> EvalResult:
     settings = settings or Settings(database_url="sqlite://")
-    _doc, model = build_site(doc_json, train_lines, settings=settings)
+    _doc, model = build_site(doc_json, train_lines, settings=settings, method=method)
     engine = Engine(lambda site_id: model if site_id == model.site_id else None,
                     EngineSettings.from_settings(settings, method=method))
     scored = [(i, line) for i, line in enumerate(test_lines) if line.get("kind") in TEST_KINDS]
@@ -116,7 +121,7 @@ def evaluate(
     # method that uses both kinds, a scan followed by its tag's ranging round of the same
     # instant (same truth, within the pairing window) is one epoch, scored at its last report.
     keep = [reason not in NOT_SCORED for reason in reasons]
-    if method in LADDER:
+    if METHODS[method].combine is not None:
         for k in range(len(reports) - 1):
             a, b = reports[k], reports[k + 1]
             if (isinstance(a, WifiScanReport) and isinstance(b, UwbReport) and a.tag_id == b.tag_id

@@ -1,73 +1,48 @@
 """The estimation pipeline every report goes through, in the server and in ``locus eval``.
 
-Per batch:
-1. UWB reports are grouped by floor and solved at once by the core with the site's method
-   (``METHODS``). The default ladder (``auto``): LOS-screened trilateration (diagnostics
-   classifier where ranges carry powers, the residual test elsewhere) when >= 3 LOS ranges
-   remain; FAUL virtual distances (seed 000) when fewer do and the site has a UWB survey;
-   otherwise all ranges with NLOS ones bias-corrected and down-weighted.
-2. WiFi scans are matched against the survey (weighted kNN) and remembered per tag. A scan
-   becomes a fix on its own only when the tag has had no UWB fix for a while; a UWB fix
-   that is not LOS-only is fused with the tag's recent scan by covariance (``fused``).
-3. In ``auto`` every fix goes through a constant-velocity Kalman filter per tag, and reports
-   with too few ranges for a fix update the tag's track range by range (EKF).
-4. Per tag, in report order: zone by point-in-polygon on the final position, zone events.
+Orchestration only: what a method does is the core's (:mod:`app.estimation.methods`); this
+module turns a batch of reports into the core's arrays, runs the method's estimators, keeps
+per-tag state and turns the estimates back into fixes. Per batch, as functions over
+arrays of the whole batch:
 
+1. ``_ranging``: a site's UWB reports become (n, m) arrays once, split by the floor most
+   of each report's anchors are on; each floor is solved by the method's ranging
+   estimators in turn (``auto``: FAUL where the floor's survey fitted it, the mitigated
+   LOS screen for the rows FAUL cannot fix). Seed 001's window SVMs judge the ranges that
+   carry a window (``samples_m``, or the tag's last ranges) when the site uses them.
+2. ``_scans``: WiFi scans become one (n, a) matrix per site for the WiFi estimator.
+3. ``_pair`` (in report order, per tag): a scan is remembered; it is a fix of its own only
+   when the tag has had no UWB fix for ``wifi_fallback_after_s``; a UWB fix is paired with
+   the tag's scan of the last ``pair_window_s``; ``_fuse`` / ``_select`` combine the pairs.
+4. ``_track`` (``auto``): one time-ordered stream per site mixes the fixes and the ranges of
+   reports too short for a fix (range-only EKF) into the tracker, so a batch of 2,048 gives
+   the fixes one report at a time would.
+5. ``_finish``: zones for the whole batch by point-in-polygon per floor, fixes, zone events.
+
+Per-tag state is evicted once a tag has been silent for ``tag_idle_s`` of report time.
 The engine keeps per-tag state, so one engine must see a tag's reports in order; the server
 runs one engine per process behind a single consumer.
 """
 
 from __future__ import annotations
 
+import json
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
 
 import numpy as np
 
-from app.config import NLOS_CLASSIFIERS
-from app.estimation.fusion import fuse_positions, isotropic_covariance
-from app.estimation.los_classifiers import DiagnosticsClassifier, NlosBiasModel, nlos_bias_correction
-from app.estimation.nlos import DEFAULT_POWER_THRESHOLD_DB, locate_uwb
+from app.estimation.contract import Estimate, RangeBatch, ScanBatch, SolveStatus
+from app.estimation.fusion import fuse_positions
+from app.estimation.los_classifiers import DiagnosticsClassifier, NlosBiasModel, WindowStatisticsSvm
+from app.estimation.methods import ESTIMATORS, METHODS, NLOS_CLASSIFIERS, build
+from app.estimation.nlos import DEFAULT_POWER_THRESHOLD_DB
 from app.estimation.tracking import PositionTracker, TrackerSettings
-from app.estimation.trilateration import (
-    SolveStatus,
-    crlb_rmse_2d,
-    llse,
-    solve_ranges,
-    weighted_centroid,
-)
-from app.estimation.wifi_models import choose_tau
-from app.locating.reports import Fix, RangeReading, Report, UwbReport, WifiScanReport, ZoneEvent
+from app.locating.reports import Fix, Report, UwbReport, WifiScanReport, ZoneEvent
 from app.locating.site_model import FloorModel, SiteModel
-
-# What ``method`` selects (per server with LOCUS_METHOD, per run with ``locus eval --method``).
-METHODS = {
-    "auto": "the ladder: LOS UWB, FAUL virtual distances, NLOS-mitigated UWB fused with WiFi, WiFi alone; "
-            "through a Kalman tracker (range-only EKF for reports with too few ranges)",
-    "fused": "the ladder without the tracker",
-    "selection": "seed 001: WiFi when the predicted reference point's accuracy > tau or < 3 LOS ranges, "
-                 "else Filtered_LSS",
-    "uwb": "LOS-screened UWB only: LOS-only trilateration when >= 3 LOS, else NLOS ranges bias-corrected "
-           "and down-weighted",
-    "filtered_lss": "seed 001's Filtered_LSS: LOS-only trilateration when >= 3 LOS, else all ranges; LOS by the rx - fp rule, "
-                    "or by seed 001's window SVMs with LOCUS_NLOS_CLASSIFIER=window_svm",
-    "lss": "plain range least squares on every range, no screen (seed 001's LSS)",
-    "llse": "linearised least squares only (seed 003)",
-    "wce": "weighted centroid of the anchors, 1/d weights (seed 003, range-free)",
-    "faul": "FAUL: zone by 3-NN on coarse positions, virtual distances, weighted LS w_p=3 w_s=1 (seed 000)",
-    "knn_distance": "conventional kNN on labelled distance fingerprints, k=3 (seed 000's C-kNN)",
-    "fpe": "nearest labelled distance fingerprint (seed 003's FPE)",
-    "wifi": "WiFi weighted kNN only (k, metric and RSS representation chosen per site by cross-validation)",
-    "wifi_dnn": "WiFi reference-point classification by an MLP 512-256-128-64 (seed 001's DNN)",
-    "wifi_rp_knn": "WiFi reference-point classification by a weighted kNN vote",
-    "wifi_gauss": "WiFi reference-point classification by per-AP Gaussians, maximum likelihood (seed 002)",
-}
-RP_METHODS = {"wifi_dnn": "dnn", "wifi_rp_knn": "knn", "wifi_gauss": "gauss"}
-WIFI_ONLY = {"wifi", *RP_METHODS}
-UWB_ONLY = {"uwb", "filtered_lss", "lss", "llse", "wce", "faul", "knn_distance", "fpe"}
-LADDER = {"auto", "fused", "selection"}
 
 # Reasons for no fix that are choices, not failures: the method does not use that kind of
 # report, or a fresh UWB fix made a WiFi scan redundant. `locus eval` does not score them.
@@ -75,10 +50,7 @@ EXCLUDED_UWB = "method_excludes_uwb"
 EXCLUDED_WIFI = "method_excludes_wifi"
 SUPERSEDED = "uwb_preferred"
 NOT_SCORED = frozenset({EXCLUDED_UWB, EXCLUDED_WIFI, SUPERSEDED})
-# Seed 001 leaves tau open; this is the threshold where a site's survey cannot choose one.
-DEFAULT_SELECTION_TAU = 0.8
-# Fewer paired survey scans than this choose nothing.
-MIN_TAU_PAIRS = 10
+REASONS = {SolveStatus.NO_SIGNAL: "no_ap_in_common", SolveStatus.NOT_FITTED: "no_survey_model"}
 
 
 @dataclass(frozen=True)
@@ -90,7 +62,7 @@ class EngineSettings:
     nlos_weight: float = 0.1
     wifi_fallback_after_s: float = 2.0
     pair_window_s: float = 1.0
-    # None: chosen per site from its survey (``MethodEngine.selection_tau``).
+    # None: chosen per site from its survey (``training.survey_tau``).
     selection_tau: float | None = None
     # How ranges with diagnostics are judged: the rx - fp rule (hardware-agnostic), the
     # logistic model trained on the Kolakowski ranges (better there, tied to that hardware),
@@ -103,6 +75,10 @@ class EngineSettings:
     # A window assembled from a tag's successive single ranges to one anchor spans at most
     # this long (a tag walking at 1 m/s moves a metre); older ranges are not used.
     window_max_span_s: float = 1.0
+    # k of the WiFi kNN; None = chosen by cross-validation on the site's survey.
+    wifi_neighbors: int | None = None
+    # A tag silent for this long (report time) loses its state: track, zone, WiFi memory.
+    tag_idle_s: float = 600.0
     tracker: TrackerSettings = field(default_factory=TrackerSettings)
 
     def __post_init__(self):
@@ -110,33 +86,40 @@ class EngineSettings:
             raise ValueError(f"Expected method in {sorted(METHODS)}, got {self.method!r}")
         if self.nlos_classifier not in NLOS_CLASSIFIERS:
             raise ValueError(f"Expected nlos_classifier in {NLOS_CLASSIFIERS}, got {self.nlos_classifier!r}")
+        if not self.tag_idle_s > 0:
+            raise ValueError(f"Expected tag_idle_s > 0, got {self.tag_idle_s}")
 
     @property
     def tracking(self) -> bool:
-        return self.method == "auto"
+        return METHODS[self.method].tracking
+
+    def estimator_settings(self) -> dict:
+        """The settings as the mapping :func:`app.estimation.methods.build` reads."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "tracker"}
 
     @classmethod
-    def from_settings(cls, settings, *, method: str = "auto") -> EngineSettings:
+    def from_settings(cls, settings, *, method: str | None = None) -> EngineSettings:
+        """Every estimation setting of ``settings`` (:class:`app.config.Settings`): the one
+        place the server and ``locus eval`` turn LOCUS_* settings into the engine's."""
         return cls(
-            method=method,
+            method=method or settings.method,
             default_tag_height_m=settings.default_tag_height_m,
             range_sigma_m=settings.range_sigma_m,
             nlos_power_threshold_db=settings.nlos_power_threshold_db,
             nlos_weight=settings.nlos_weight,
             wifi_fallback_after_s=settings.wifi_fallback_after_s,
             nlos_classifier=settings.nlos_classifier,
-            nlos_model=_read_nlos_model(settings.nlos_model_path),
+            nlos_model=read_nlos_model(settings.nlos_model_path),
             selection_tau=settings.selection_tau,
+            wifi_neighbors=settings.wifi_neighbors,
+            tag_idle_s=settings.tag_idle_s,
         )
 
 
-def _read_nlos_model(path: str | None) -> dict | None:
+def read_nlos_model(path: str | None) -> dict | None:
     """A site's retrained NLOS model (``locus model train-nlos --out PATH``), checked at start."""
     if not path:
         return None
-    import json
-    from pathlib import Path
-
     doc = json.loads(Path(path).read_text())
     missing = {"classifier", "bias_correction"} - set(doc)
     if missing:
@@ -158,66 +141,107 @@ class LocateResult:
     reasons: list[str | None] = field(default_factory=list)
 
 
-@dataclass
-class _Estimate:
-    """A position before per-tag logic: what the core said about one report."""
-
-    floor: str
-    xy: np.ndarray  # (2,)
-    z_m: float
-    P: np.ndarray | None  # (2, 2) or None where the method gives no covariance
-    method: str
-    anchors_used: list[str]
-    nlos_anchors: list[str]
-    los_count: int = 0
-    los_only: bool = False
-    quality: dict = field(default_factory=dict)
-
-    @property
-    def accuracy_m(self) -> float | None:
-        return None if self.P is None else float(np.sqrt(max(np.trace(self.P), 0.0)))
+def window_screen(svm: WindowStatisticsSvm, floor: FloorModel, ranges_m: np.ndarray, cells, windows):
+    """Seed 001's screen on the ranges that carry a window: (n, m) P(NLOS) in {0, 1} where
+    a window was judged (NaN elsewhere), and the ranges with each judged window's mean in
+    place of its distance ("a LOS window contributes its mean range"). ``cells``: (row,
+    column) of each window."""
+    p_nlos = np.full(ranges_m.shape, np.nan)
+    if not windows:
+        return p_nlos, ranges_m
+    rows, cols = (np.array(v, dtype=int) for v in zip(*cells))
+    windows_m = np.array(windows, dtype=float)
+    anchor_ids = np.array(floor.anchor_ids, dtype=str)[cols]
+    p_nlos[rows, cols] = svm.predict(windows_m, anchor_ids).astype(float)
+    ranges_m = ranges_m.copy()
+    ranges_m[rows, cols] = svm.window_range_m(windows_m)
+    return p_nlos, ranges_m
 
 
-class _Emitter:
-    """Collects one floor batch's estimates (or reasons) by row."""
+class _Rows:
+    """The batch's estimates, one row per report (the arrays every ladder step works on)."""
 
-    def __init__(self, floor: FloorModel, heights_m: np.ndarray, n: int):
-        self.floor = floor
-        self.heights_m = heights_m
-        self.ids = np.array(floor.anchor_ids, dtype=object)
-        self.items: list[_Estimate | str] = ["unlocated"] * n
+    def __init__(self, n: int):
+        self.ok = np.zeros(n, dtype=bool)
+        self.reason = np.full(n, "unlocated", dtype=object)
+        self.xy = np.full((n, 2), np.nan)
+        self.z = np.full(n, np.nan)
+        self.P = np.full((n, 2, 2), np.nan)
+        self.method = np.full(n, None, dtype=object)
+        self.floor = np.full(n, None, dtype=object)
+        self.used = np.full(n, None, dtype=object)  # tuples of anchor ids; None = none
+        self.nlos = np.full(n, None, dtype=object)
+        self.selected = np.zeros(n, dtype=bool)  # went through seed 001's selection
+        self.los_only = np.zeros(n, dtype=bool)
+        self.los_count = np.zeros(n, dtype=np.int64)
+        self.quality: dict[str, np.ndarray] = {}
 
-    def emit(self, rows, position, covariance, labels, used, nlos, *, status=None, los_count=None, los_only=None,
-             quality=None) -> None:
-        for k, row in enumerate(rows):
-            if status is not None and int(status[k]) != SolveStatus.OK:
-                self.items[row] = SolveStatus(int(status[k])).name.lower()
-                continue
-            if not np.isfinite(position[k, :2]).all():
-                self.items[row] = "no_solution"
-                continue
-            z = position[k, 2] if position.shape[1] > 2 else np.nan
-            self.items[row] = _Estimate(
-                floor=self.floor.id, xy=np.array(position[k, :2], dtype=float),
-                z_m=float(z) if np.isfinite(z) else float(self.heights_m[row]),
-                P=None if covariance is None else np.asarray(covariance[k][:2, :2], dtype=float),
-                method=labels[k], anchors_used=list(self.ids[used[k]]), nlos_anchors=list(self.ids[nlos[k]]),
-                los_count=0 if los_count is None else int(los_count[k]),
-                los_only=False if los_only is None else bool(los_only[k]),
-                quality={} if quality is None else {key: _finite(v[k]) for key, v in quality.items()},
-            )
+    def fail(self, rows, reason: str) -> None:
+        self.ok[rows] = False
+        self.reason[rows] = reason
+
+    def column(self, key: str, dtype=float) -> np.ndarray:
+        if key not in self.quality:
+            n = self.ok.size
+            self.quality[key] = np.full(n, np.nan) if dtype is float else np.full(n, None, dtype=object)
+        return self.quality[key]
+
+    def put(self, rows: np.ndarray, est: Estimate, *, floor: str | None, column_ids: tuple, heights: np.ndarray):
+        """Write ``est`` (its rows = ``rows``) with ``floor`` (None: the estimate's own)."""
+        ok = est.ok
+        good, bad = rows[ok], rows[~ok]
+        status = est.status[~ok].tolist()
+        self.fail(bad, np.array([REASONS.get(s) or SolveStatus(s).name.lower() for s in status], dtype=object)
+                  if status else [])
+        if not good.size:
+            return
+        self.ok[good] = True
+        self.reason[good] = None
+        self.xy[good] = est.position_m[ok, :2]
+        z = est.position_m[ok, 2]
+        self.z[good] = np.where(np.isfinite(z), z, heights[ok])
+        self.P[good] = est.covariance_m2[ok]
+        self.method[good] = est.method[ok]
+        self.floor[good] = floor if floor is not None else est.floor[ok]
+        self.used[good] = _ids_of(est.used_mask[ok], column_ids)
+        self.nlos[good] = _ids_of(est.nlos_mask[ok], column_ids)
+        self.los_only[good] = est.los_only[ok]
+        self.los_count[good] = est.los_count[ok]
+        for key, values in est.quality.items():
+            self.column(key, object if values.dtype == object else float)[good] = values[ok]
+
+
+def _ids_of(mask: np.ndarray, ids: tuple) -> np.ndarray:
+    """(n,) object: each row's column ids as a tuple (rows sharing a mask share the tuple)."""
+    out = np.full(mask.shape[0], None, dtype=object)
+    if not ids:
+        return out
+    if mask.shape[1] <= 62:
+        codes = mask.astype(np.int64) @ (np.int64(1) << np.arange(mask.shape[1], dtype=np.int64))
+        cache: dict[int, tuple] = {}
+        for i, code in enumerate(codes.tolist()):
+            found = cache.get(code)
+            if found is None:
+                found = cache[code] = tuple(ids[j] for j in np.flatnonzero(mask[i]).tolist())
+            out[i] = found
+        return out
+    for i, row in enumerate(mask):
+        out[i] = tuple(ids[j] for j in np.flatnonzero(row).tolist())
+    return out
 
 
 @dataclass
 class _TagState:
+    last_s: float = -np.inf
     zone_id: str | None = None
     floor: str | None = None
     last_uwb_fix_s: float = -np.inf
     wifi_s: float = -np.inf
-    wifi: _Estimate | None = None
+    wifi: tuple | None = None  # (xy, P, floor, z, quality dict) of the tag's last scan fix
     # The tag's latest ranges per anchor, (timestamp_s, distance_m), newest last: the window
     # seed 001's SVM classifies when a report does not carry its own ``samples_m``.
     ranges: dict[str, deque] = field(default_factory=dict)
+    tracks: set = field(default_factory=set)
 
 
 class Engine:
@@ -247,11 +271,13 @@ class Engine:
         by_method: dict[tuple[str, str], list[int]] = {}
         keys: dict[str, tuple[str, str]] = {}
         for i, report in enumerate(reports):
-            if report.site_id not in keys:
-                keys[report.site_id] = self._site_key(report.site_id)
-            by_method.setdefault(keys[report.site_id], []).append(i)
-        if len(by_method) == 1:
-            return self._engine(*next(iter(by_method))).locate(reports)
+            key = keys.get(report.site_id)
+            if key is None:
+                key = keys[report.site_id] = self._site_key(report.site_id)
+            by_method.setdefault(key, []).append(i)
+        if len(by_method) <= 1:
+            key = next(iter(by_method), (self.settings.method, self.settings.nlos_classifier))
+            return self._engine(*key).locate(reports)
         merged = LocateResult(reasons=[None] * len(reports))
         placed: list[tuple[int, Fix]] = []
         for key, indices in by_method.items():
@@ -272,6 +298,14 @@ class Engine:
         for engine in self._engines.values():
             engine.forget_tag(tag_id)
 
+    def state_counts(self) -> dict[str, int]:
+        """How many per-tag entries the engine holds (tag states, tracks, tracker slots)."""
+        counts = {"tags": 0, "tracks": 0, "tracker_slots": 0}
+        for engine in self._engines.values():
+            for key, value in engine.state_counts().items():
+                counts[key] += value
+        return counts
+
 
 class MethodEngine:
     """The pipeline of one method, with its per-tag state."""
@@ -279,84 +313,149 @@ class MethodEngine:
     def __init__(self, site_models: Callable[[str], SiteModel | None], settings: EngineSettings | None = None):
         self._site_models = site_models
         self.settings = settings or EngineSettings()
-        self._tags: dict[str, _TagState] = {}
+        self.spec = METHODS[self.settings.method]
+        self._params = self.settings.estimator_settings()
+        self._tags: OrderedDict[str, _TagState] = OrderedDict()
         self._trackers: dict[str, PositionTracker] = {}
-        model = self.settings.nlos_model
-        self._classifier = DiagnosticsClassifier.from_dict(model["classifier"]) if model else DiagnosticsClassifier.default()
-        self._bias_model = NlosBiasModel.from_dict(model["bias_correction"]) if model else NlosBiasModel.default()
+        # Survey-free estimators per (site, version, floor, name): cheap, built on first use.
+        self._plain: dict[tuple, object] = {}
+        self._newest_s = -np.inf
+
+    def state_counts(self) -> dict[str, int]:
+        return {"tags": len(self._tags),
+                "tracks": sum(len(t.track_ids) for t in self._trackers.values()),
+                "tracker_slots": sum(t.n_slots for t in self._trackers.values())}
+
+    # ---------------------------------------------------------------------------------
 
     def locate(self, reports: Sequence[Report]) -> LocateResult:
         """Fixes for ``reports`` (in time order), with zone events."""
-        estimates: list[_Estimate | str | None] = [None] * len(reports)
+        n = len(reports)
+        rows = _Rows(n)
+        if not n:
+            return LocateResult()
+        times = np.fromiter((r.timestamp_s for r in reports), dtype=float, count=n)
         by_site: dict[str, list[int]] = {}
         for i, report in enumerate(reports):
             by_site.setdefault(report.site_id, []).append(i)
         models: dict[str, SiteModel] = {}
+        uwb_rows: dict[str, np.ndarray] = {}
         for site_id, indices in by_site.items():
             model = self._site_models(site_id)
+            index = np.asarray(indices)
             if model is None:
-                for i in indices:
-                    estimates[i] = "unknown_site"
+                rows.fail(index, "unknown_site")
                 continue
-            model.fit_surveys()
             models[site_id] = model
-            uwb = [i for i in indices if isinstance(reports[i], UwbReport)]
-            wifi = [i for i in indices if isinstance(reports[i], WifiScanReport)]
-            for i, estimate in zip(uwb, self._uwb_estimates(model, [reports[i] for i in uwb])):
-                estimates[i] = estimate
-            for i, estimate in zip(wifi, self._wifi_estimates(model, [reports[i] for i in wifi])):
-                estimates[i] = estimate
-        taus = {site_id: self.selection_tau(model)["tau"] for site_id, model in models.items()
-                if self.settings.method == "selection"}
-        chosen = self._choose(reports, estimates, taus)
-        if self.settings.tracking:
-            chosen = self._track(reports, chosen, models)
-        return self._finish(reports, chosen, models)
+            is_uwb = np.fromiter((type(reports[i]) is UwbReport for i in indices), dtype=bool, count=len(indices))
+            uwb_rows[site_id] = index[is_uwb]
+            self._ranging(model, reports, index[is_uwb], rows)
+            self._scans(model, reports, index[~is_uwb], rows)
+        paired = self._pair(reports, times, rows)
+        if self.spec.combine == "fuse":
+            self._fuse(paired, rows)
+        elif self.spec.combine == "select":
+            self._select(paired, rows, models, reports)
+        if self.spec.tracking:
+            for site_id, model in models.items():
+                self._track(model, reports, times, np.asarray(by_site[site_id]), uwb_rows[site_id], rows)
+        result = self._finish(reports, times, rows, models)
+        self._newest_s = max(self._newest_s, float(times.max()))
+        self._evict()
+        return result
 
     # UWB --------------------------------------------------------------------------------
 
-    def _uwb_estimates(self, model: SiteModel, reports: list[UwbReport]) -> list[_Estimate | str]:
-        if not reports:
-            return []
-        if self.settings.method in WIFI_ONLY:
-            return [EXCLUDED_UWB] * len(reports)
-        out: list[_Estimate | str] = ["no_anchor_on_floor"] * len(reports)
-        for floor_id, indices in self._by_floor(model, reports).items():
+    def _estimator(self, model: SiteModel, name: str, floor_id: str | None):
+        if ESTIMATORS[name].requires_survey:
+            trained = model.trained
+            return None if trained is None else trained.estimators.get((name, floor_id))
+        key = (model.site_id, model.version, floor_id, name)
+        estimator = self._plain.get(key)
+        if estimator is None:
+            if len(self._plain) > 256:  # old site versions
+                self._plain.clear()
             floor = model.floors[floor_id]
-            batch = [reports[i] for i in indices]
-            for i, estimate in zip(indices, self._solve_floor(model, floor, batch)):
-                out[i] = estimate
-        return out
+            estimator = self._plain[key] = build(name, self._params).fit(model.floor_survey(
+                floor, [], tag_height_m=self.settings.default_tag_height_m))
+        return estimator
 
-    @staticmethod
-    def _by_floor(model: SiteModel, reports: list[UwbReport]) -> dict[str, list[int]]:
-        """Report indices by the floor most of each report's answering anchors are on."""
-        by_floor: dict[str, list[int]] = {}
-        for i, report in enumerate(reports):
-            floors = [model.anchor_floor[r.anchor_id][0] for r in report.ranges if r.anchor_id in model.anchor_floor]
-            if floors:
-                values, counts = np.unique(floors, return_counts=True)
-                by_floor.setdefault(str(values[np.argmax(counts)]), []).append(i)
-        return by_floor
+    def _ranging(self, model: SiteModel, reports: Sequence[Report], index: np.ndarray, rows: _Rows) -> None:
+        if not index.size:
+            return
+        if not self.spec.uwb:
+            rows.fail(index, EXCLUDED_UWB)
+            return
+        layout = _layout(model)
+        batch = [reports[i] for i in index.tolist()]
+        flat = [(k, r.anchor_id, r.distance_m, r.rx_power_dbm, r.fp_power_dbm)
+                for k, report in enumerate(batch) for r in report.ranges]
+        nb = len(batch)
+        if not flat:
+            rows.fail(index, "no_anchor_on_floor")
+            return
+        ks, anchor_ids, distances, rx, fp = zip(*flat)
+        column = np.fromiter((layout.column.get(a, -1) for a in anchor_ids), dtype=np.int64, count=len(flat))
+        known = column >= 0
+        k = np.asarray(ks, dtype=np.int64)[known]
+        c = column[known]
+        width = layout.n_columns
+        ranges = np.full((nb, width), np.nan)
+        rx_dbm = np.full((nb, width), np.nan)
+        fp_dbm = np.full((nb, width), np.nan)
+        ranges[k, c] = np.asarray(distances, dtype=float)[known]
+        rx_dbm[k, c] = np.asarray(rx, dtype=float)[known]
+        fp_dbm[k, c] = np.asarray(fp, dtype=float)[known]
+        # The floor most of a report's answering anchors are on (ties: the first floor id).
+        votes = np.zeros((nb, len(layout.floor_ids)), dtype=np.int64)
+        np.add.at(votes, (k, layout.floor_of_column[c]), 1)
+        floor_of = np.where(votes.max(axis=1) > 0, np.argmax(votes[:, layout.vote_order], axis=1), -1)
+        floor_of = np.where(floor_of >= 0, layout.vote_order[np.maximum(floor_of, 0)], -1)
+        rows.fail(index[floor_of < 0], "no_anchor_on_floor")
+        heights = np.fromiter((model.tag_heights_m.get(r.tag_id, self.settings.default_tag_height_m) for r in batch),
+                              dtype=float, count=nb)
+        svm = model.trained.window_svm if model.trained is not None else None
+        use_windows = self.settings.nlos_classifier == "window_svm" and svm is not None
+        for f, floor_id in enumerate(layout.floor_ids):
+            local = np.flatnonzero(floor_of == f)
+            if not local.size:
+                continue
+            floor = model.floors[floor_id]
+            cols = layout.columns_of_floor[f]
+            r_f = ranges[local][:, cols]
+            p_window = np.full(r_f.shape, np.nan)
+            if use_windows:
+                p_window, r_f = self._windows(svm, model, floor, [batch[j] for j in local.tolist()], r_f)
+            inputs = RangeBatch(r_f, rx_dbm[local][:, cols], fp_dbm[local][:, cols], heights[local], p_window)
+            est = self._chain(model, floor_id, inputs, raw_ranges=ranges[local][:, cols])
+            rows.put(index[local], est, floor=floor_id, column_ids=floor.anchor_ids, heights=heights[local])
 
-    def _window_nlos(self, model: SiteModel, floor: FloorModel, reports: list[UwbReport], ranges_m: np.ndarray,
-                     *, history: bool = True):
-        """Seed 001's screen where it applies: (n, m) P(NLOS) in {0, 1} from the anchor's SVM
-        for every range with a window (NaN elsewhere), and the ranges with each classified
-        window's mean in place of its distance (seed 001: "a LOS window contributes its mean
-        range"). A range's window is its ``samples_m`` when it carries k of them; otherwise,
-        with ``history``, the tag's last k ranges to that anchor (this one included) when
-        they span at most ``window_max_span_s``: a gateway that reports one range per round
-        still gets seed 001's classification once the tag has ranged k times."""
-        n, m = ranges_m.shape
-        p_nlos = np.full((n, m), np.nan)
-        svm = model.window_svm
-        if self.settings.nlos_classifier != "window_svm" or svm is None:
-            return p_nlos, ranges_m
+    def _chain(self, model: SiteModel, floor_id: str, inputs: RangeBatch, *, raw_ranges: np.ndarray) -> Estimate:
+        """The method's ranging estimators in turn, each on the rows the previous could not fix.
+        Survey methods (FAUL) see the measured ranges; the screens see the window means."""
+        est = None
+        for name in self.spec.uwb:
+            estimator = self._estimator(model, name, floor_id)
+            todo = np.arange(inputs.n) if est is None else np.flatnonzero(~est.ok)
+            if not todo.size:
+                break
+            given = inputs if not ESTIMATORS[name].requires_survey else replace(inputs, ranges_m=raw_ranges)
+            sub = (Estimate.failed(todo.size, inputs.ranges_m.shape[1], SolveStatus.NOT_FITTED, label=name)
+                   if estimator is None else estimator.predict(given.take(todo) if est is not None else given))
+            est = sub if est is None else est.where(todo, sub)
+        return est
+
+    def _windows(self, svm, model: SiteModel, floor: FloorModel, reports: list[UwbReport], ranges_m: np.ndarray,
+                 *, history: bool = True):
+        """Seed 001's windows of one floor batch: a range's window is its ``samples_m`` when it
+        carries k of them; otherwise, with ``history``, the tag's last k ranges to that anchor
+        (this one included) when they span at most ``window_max_span_s``: a gateway that
+        reports one range per round still gets seed 001's classification once the tag has
+        ranged k times."""
         k = svm.window
-        rows, cols, windows = [], [], []
+        cells, windows = [], []
         for row, report in enumerate(reports):
-            state = self._tags.setdefault(report.tag_id, _TagState()) if history else None
+            state = self._state(report.tag_id, report.timestamp_s) if history else None
             for reading in report.ranges:
                 where = model.anchor_floor.get(reading.anchor_id)
                 if where is None or where[0] != floor.id:
@@ -369,401 +468,218 @@ class MethodEngine:
                     past.append((report.timestamp_s, reading.distance_m))
                     if len(past) == k and report.timestamp_s - past[0][0] <= self.settings.window_max_span_s:
                         window = [d for _, d in past]
-                if window is None:
-                    continue
-                rows.append(row)
-                cols.append(where[1])
-                windows.append(window)
-        if not windows:
-            return p_nlos, ranges_m
-        windows_m = np.array(windows, dtype=float)
-        anchor_ids = np.array([floor.anchor_ids[c] for c in cols], dtype=str)
-        p_nlos[rows, cols] = svm.predict(windows_m, anchor_ids).astype(float)
-        ranges_m = ranges_m.copy()
-        ranges_m[rows, cols] = svm.window_range_m(windows_m)
-        return p_nlos, ranges_m
-
-    def _arrays(self, model: SiteModel, floor: FloorModel, reports: list[UwbReport]):
-        n, m = len(reports), len(floor.anchor_ids)
-        ranges_m = np.full((n, m), np.nan)
-        rx_dbm = np.full((n, m), np.nan)
-        fp_dbm = np.full((n, m), np.nan)
-        heights_m = np.empty(n)
-        for row, report in enumerate(reports):
-            heights_m[row] = model.tag_heights_m.get(report.tag_id, self.settings.default_tag_height_m)
-            for reading in report.ranges:
-                where = model.anchor_floor.get(reading.anchor_id)
-                if where is None or where[0] != floor.id:
-                    continue
-                col = where[1]
-                ranges_m[row, col] = reading.distance_m
-                if reading.rx_power_dbm is not None:
-                    rx_dbm[row, col] = reading.rx_power_dbm
-                if reading.fp_power_dbm is not None:
-                    fp_dbm[row, col] = reading.fp_power_dbm
-        return ranges_m, rx_dbm, fp_dbm, heights_m
-
-    def _solve_floor(self, model: SiteModel, floor: FloorModel, reports: list[UwbReport]) -> list[_Estimate | str]:
-        s = self.settings
-        method = s.method
-        ranges, rx, fp, heights = self._arrays(model, floor, reports)
-        p_window, window_ranges = self._window_nlos(model, floor, reports, ranges)
-        n = len(reports)
-        valid = np.isfinite(ranges)
-        out = _Emitter(floor, heights, n)
-        everything = np.arange(n)
-        no_nlos = np.zeros_like(valid)
-        if method == "lss":
-            sol = solve_ranges(floor.anchor_positions_m, ranges, tag_height_m=heights, range_sigma_m=s.range_sigma_m)
-            out.emit(everything, sol.position_m, sol.covariance_m2, ["lss"] * n, valid, no_nlos, status=sol.status,
-                     quality={"gdop": sol.gdop, "residual_rms_m": sol.residual_rms_m})
-        elif method == "llse":
-            position, status = llse(floor.anchor_positions_m, ranges, tag_height_m=heights)
-            sigma = crlb_rmse_2d(floor.anchor_positions_m, position, range_sigma_m=s.range_sigma_m, mask=valid)
-            out.emit(everything, position, isotropic_covariance(sigma), ["llse"] * n, valid, no_nlos, status=status)
-        elif method == "wce":
-            position = weighted_centroid(floor.anchor_positions_m, ranges)
-            status = np.where(valid.sum(axis=1) >= 1, SolveStatus.OK, SolveStatus.TOO_FEW_RANGES)
-            out.emit(everything, position, None, ["wce"] * n, valid, no_nlos, status=status)
-        elif method in ("knn_distance", "fpe"):
-            knn = (model.distance_knn if method == "knn_distance" else model.distance_fpe).get(floor.id)
-            if knn is None:
-                return ["no_labelled_uwb_survey"] * n
-            xy, status = knn.predict(np.nan_to_num(ranges, nan=0.0))
-            out.emit(everything, np.column_stack([xy, heights]), None, ["uwb_fp"] * n, valid, no_nlos, status=status)
-        elif method == "faul":
-            if floor.id not in model.faul:
-                return ["no_uwb_survey"] * n
-            self._faul(model, floor, everything, ranges, heights, out)
-        elif method in ("auto", "fused") and floor.id in model.faul:
-            # A surveyed FAUL site knows each zone's LOS-set: trilateration on it, measured where
-            # the anchors answered, virtual distances where not (seed 000), beats screening every
-            # range (measured: see README); where FAUL cannot fix, the screen takes over.
-            self._faul(model, floor, everything, ranges, heights, out)
-            rest = np.array([i for i in range(n) if not isinstance(out.items[i], _Estimate)], dtype=int)
-            if rest.size:
-                self._screened(floor, window_ranges[rest], rx[rest], fp[rest], heights[rest], out, rest,
-                               p_window=p_window[rest])
-        else:
-            self._screened(floor, window_ranges, rx, fp, heights, out, everything, p_window=p_window)
-        return out.items
-
-    def _screened(self, floor: FloorModel, ranges, rx, fp, heights, out: _Emitter, rows: np.ndarray, *,
-                  p_window: np.ndarray) -> None:
-        """LOS-screened trilateration of ``rows`` (Filtered_LSS with the rule or seed 001's
-        window SVMs, or the ladder's mitigated screen)."""
-        rule_only = self.settings.method in ("filtered_lss", "selection")
-        screened = self._screen(floor, ranges, rx, fp, heights, rule_only=rule_only, p_window=p_window)
-        sol = screened.solution
-        los_count = (screened.used_mask & ~screened.nlos_mask).sum(axis=1)
-        weak = "lss" if rule_only else "uwb_nlos"
-        labels = ["uwb" if lo else weak for lo in screened.los_only]
-        out.emit(rows, sol.position_m, sol.covariance_m2, labels, screened.used_mask, screened.nlos_mask,
-                 status=sol.status, los_count=los_count, los_only=screened.los_only,
-                 quality={"gdop": sol.gdop, "residual_rms_m": sol.residual_rms_m})
-
-    def _screen(self, floor: FloorModel, ranges, rx, fp, heights, *, rule_only: bool, p_window: np.ndarray):
-        s = self.settings
-        # Seed 001's SVM decides the ranges that carry a window; the rule the others.
-        window = p_window if np.isfinite(p_window).any() else None
-        if rule_only:
-            return locate_uwb(floor.anchor_positions_m, ranges, rx_power_dbm=rx, fp_power_dbm=fp,
-                              tag_height_m=heights, range_sigma_m=s.range_sigma_m,
-                              power_threshold_db=s.nlos_power_threshold_db, nlos_weight=1.0,
-                              nlos_probability=window)
-        if s.nlos_classifier != "diagnostics":
-            # The rule, then NLOS ranges down-weighted: no assumption about this hardware's excess.
-            return locate_uwb(floor.anchor_positions_m, ranges, rx_power_dbm=rx, fp_power_dbm=fp,
-                              tag_height_m=heights, range_sigma_m=s.range_sigma_m,
-                              power_threshold_db=s.nlos_power_threshold_db, nlos_weight=s.nlos_weight,
-                              nlos_probability=window)
-        # The model trained on real labelled ranges, and its learned NLOS excess subtracted
-        # (both from the Kolakowski hardware: choose this where the anchors are alike).
-        p_nlos = self._classifier.predict_proba(rx, fp, ranges)
-        corrected, weights = nlos_bias_correction(ranges, p_nlos, rx_power_dbm=rx, fp_power_dbm=fp,
-                                                  model=self._bias_model)
-        return locate_uwb(floor.anchor_positions_m, ranges, rx_power_dbm=rx, fp_power_dbm=fp,
-                          tag_height_m=heights, range_sigma_m=s.range_sigma_m,
-                          power_threshold_db=s.nlos_power_threshold_db, nlos_weight=s.nlos_weight,
-                          nlos_probability=p_nlos, fallback_ranges_m=corrected,
-                          fallback_weights=np.where(np.isfinite(p_nlos), weights, 1.0))
-
-    def _faul(self, model: SiteModel, floor: FloorModel, rows: np.ndarray, ranges, heights, out: _Emitter) -> None:
-        faul, _zones = model.faul[floor.id]
-        estimate = faul.predict(ranges, tag_height_m=heights)
-        labels = ["uwb_vdm" if v.any() else "uwb" for v in estimate.virtual_mask]
-        measured = estimate.used_mask & ~estimate.virtual_mask
-        # Measured ranges outside the zone's LOS-set are NLOS by the survey's design.
-        outside = np.isfinite(ranges) & ~estimate.used_mask
-        # FAUL's weights are relative (w_p = 3 for a measured range): scale so that a measured
-        # range counts with the ranging sigma and a virtual one with sqrt(w_p / w_s) times it.
-        covariance = estimate.solution.covariance_m2 * faul.w_primary
-        out.emit(rows, estimate.position_m, covariance, labels, measured, outside,
-                 status=estimate.status, los_count=measured.sum(axis=1), los_only=~estimate.virtual_mask.any(axis=1),
-                 quality={"gdop": estimate.solution.gdop, "virtual_distances": estimate.virtual_mask.sum(axis=1)})
+                if window is not None:
+                    cells.append((row, where[1]))
+                    windows.append(window)
+        return window_screen(svm, floor, ranges_m, cells, windows)
 
     # WiFi -------------------------------------------------------------------------------
 
-    def _wifi_estimates(self, model: SiteModel, reports: list[WifiScanReport]) -> list[_Estimate | str]:
-        if not reports:
-            return []
-        if self.settings.method in UWB_ONLY:
-            return [EXCLUDED_WIFI] * len(reports)
-        if model.wifi is None:
-            return ["no_wifi_survey"] * len(reports)
-        rss = model.rss_matrix([r.rss_dbm for r in reports])
-        kind = RP_METHODS.get(self.settings.method) or ("dnn" if self.settings.method == "selection" else None)
-        if kind is not None:
-            return self._rp_estimates(model, reports, rss, kind)
-        estimate = model.wifi.predict(rss)
-        out: list[_Estimate | str] = []
-        covariance = isotropic_covariance(estimate.accuracy_m)
-        for row, report in enumerate(reports):
-            if estimate.status[row] != 0:
-                out.append("no_ap_in_common")
-                continue
-            out.append(_Estimate(
-                floor=str(estimate.floor[row]), xy=np.array(estimate.position_m[row], dtype=float),
-                z_m=model.tag_heights_m.get(report.tag_id, self.settings.default_tag_height_m),
-                P=covariance[row], method="wifi", anchors_used=[], nlos_anchors=[],
-                quality={"aps_heard": len(report.rss_dbm)},
-            ))
-        return out
-
-    def _rp_estimates(self, model: SiteModel, reports: list[WifiScanReport], rss: np.ndarray, kind: str) -> list:
-        """Scans classified to a reference point (seed 001), with the out-of-fold accuracy of
-        the predicted point that the selection rule compares with tau."""
-        fitted = model.rp_model(kind)
-        if fitted is None:
-            return ["no_reference_points"] * len(reports)
-        classifier, accuracy = fitted
-        heard = np.isfinite(rss).any(axis=1)
-        prediction = classifier.predict_rp(np.where(heard[:, None], rss, np.nan))
-        spread = model.wifi.min_accuracy_m if hasattr(model.wifi, "min_accuracy_m") else 1.0
-        out: list = []
-        for row, report in enumerate(reports):
-            if not heard[row]:
-                out.append("no_ap_in_common")
-                continue
-            rp = classifier.rp_ids_[prediction.rp_index[row]]
-            rp_accuracy = accuracy.get(rp, float("nan"))
-            # A point classifier states no spread; take the RP's own CV accuracy into it:
-            # a point right 90% of the time is believed within about a grid step.
-            sigma = spread / max(rp_accuracy, 0.1) if np.isfinite(rp_accuracy) else 3.0 * spread
-            out.append(_Estimate(
-                floor=str(prediction.floor[row]), xy=np.array(prediction.position_m[row], dtype=float),
-                z_m=model.tag_heights_m.get(report.tag_id, self.settings.default_tag_height_m),
-                P=isotropic_covariance([sigma])[0], method="wifi", anchors_used=[], nlos_anchors=[],
-                quality={"rp_id": str(rp), "rp_accuracy": _finite(rp_accuracy),
-                         "confidence": _finite(prediction.confidence[row])},
-            ))
-        return out
+    def _scans(self, model: SiteModel, reports: Sequence[Report], index: np.ndarray, rows: _Rows) -> None:
+        if not index.size:
+            return
+        name = self.spec.wifi
+        if name is None:
+            rows.fail(index, EXCLUDED_WIFI)
+            return
+        estimator = self._estimator(model, name, None)
+        if estimator is None:
+            rows.fail(index, REASONS[SolveStatus.NOT_FITTED])
+            return
+        batch = [reports[i] for i in index.tolist()]
+        flat = [(k, bssid, v) for k, report in enumerate(batch) for bssid, v in report.rss_dbm.items()]
+        rss = np.full((len(batch), len(model.ap_columns)), np.nan)
+        if flat:
+            ks, bssids, values = zip(*flat)
+            column = np.fromiter((model.ap_columns.get(b, -1) for b in bssids), dtype=np.int64, count=len(flat))
+            known = column >= 0
+            rss[np.asarray(ks)[known], column[known]] = np.asarray(values, dtype=float)[known]
+        heights = np.fromiter((model.tag_heights_m.get(r.tag_id, self.settings.default_tag_height_m) for r in batch),
+                              dtype=float, count=len(batch))
+        rows.put(index, estimator.predict(ScanBatch(rss)), floor=None, column_ids=(), heights=heights)
 
     # The ladder: which estimate stands for each report ---------------------------------
 
-    def _choose(self, reports: Sequence[Report], estimates: list[_Estimate | str | None],
-                taus: dict[str, float]) -> list[_Estimate | str]:
+    def _state(self, tag_id: str, t_s: float) -> _TagState:
+        state = self._tags.get(tag_id)
+        if state is None:
+            state = self._tags[tag_id] = _TagState()
+        elif state.last_s < t_s:
+            self._tags.move_to_end(tag_id)
+        state.last_s = max(state.last_s, t_s)
+        return state
+
+    def _pair(self, reports: Sequence[Report], times: np.ndarray, rows: _Rows) -> list[tuple[int, tuple]]:
+        """Per tag, in report order: remember scans, supersede scans while UWB fixes, and pair
+        each UWB fix with the tag's scan of the last ``pair_window_s`` on its floor."""
         s = self.settings
-        chosen: list[_Estimate | str] = []
-        for report, estimate in zip(reports, estimates):
-            state = self._tags.setdefault(report.tag_id, _TagState())
-            if isinstance(report, WifiScanReport):
-                if isinstance(estimate, _Estimate):
-                    state.wifi, state.wifi_s = estimate, report.timestamp_s
-                    if s.method in LADDER and report.timestamp_s - state.last_uwb_fix_s < s.wifi_fallback_after_s:
+        combine = self.spec.combine is not None
+        paired: list[tuple[int, tuple]] = []
+        ok = rows.ok.tolist()
+        for i, report in enumerate(reports):
+            t = times[i]
+            state = self._state(report.tag_id, t)
+            if type(report) is WifiScanReport:
+                if ok[i] and combine:
+                    state.wifi = (rows.xy[i].copy(), rows.P[i].copy(), rows.floor[i], rows.z[i],
+                                  {k: v[i] for k, v in rows.quality.items()})
+                    state.wifi_s = t
+                    if t - state.last_uwb_fix_s < s.wifi_fallback_after_s:
                         # UWB is fixing this tag; the scan waits to be paired with its next report.
-                        estimate = SUPERSEDED
-                chosen.append(estimate or "unlocated")
+                        rows.fail(i, SUPERSEDED)
                 continue
-            if not isinstance(estimate, _Estimate):
-                chosen.append(estimate or "unlocated")
+            if not ok[i]:
                 continue
-            state.last_uwb_fix_s = report.timestamp_s
-            paired = state.wifi if report.timestamp_s - state.wifi_s <= s.pair_window_s else None
-            if paired is not None and paired.floor == estimate.floor:
-                if s.method == "selection":
-                    estimate = self._select(estimate, paired, taus[report.site_id])
-                elif s.method in ("auto", "fused") and not estimate.los_only and estimate.P is not None:
-                    estimate = self._fuse(estimate, paired)
-            chosen.append(estimate)
-        return chosen
+            state.last_uwb_fix_s = t
+            if combine and state.wifi is not None and t - state.wifi_s <= s.pair_window_s \
+                    and state.wifi[2] == rows.floor[i]:
+                paired.append((i, state.wifi))
+        return paired
 
-    def _fuse(self, uwb: _Estimate, wifi: _Estimate) -> _Estimate:
-        fused = fuse_positions(uwb.xy[None], uwb.P[None], wifi.xy[None], wifi.P[None])
-        if not fused.fused[0]:
-            return replace(uwb, quality={**uwb.quality, "wifi_inconsistent": True})
-        return replace(uwb, xy=fused.position_m[0], P=fused.covariance_m2[0], method="fused",
-                       quality={**uwb.quality, "fusion_mahalanobis": float(fused.mahalanobis[0])})
+    def _fuse(self, paired: list[tuple[int, tuple]], rows: _Rows) -> None:
+        """Covariance-weighted fusion of the UWB fixes that are not LOS-only with their scans."""
+        take = [(i, w) for i, w in paired if not rows.los_only[i] and np.isfinite(rows.P[i]).all()]
+        if not take:
+            return
+        idx = np.array([i for i, _ in take])
+        fused = fuse_positions(rows.xy[idx], rows.P[idx], np.stack([w[0] for _, w in take]),
+                               np.stack([w[1] for _, w in take]))
+        did = fused.fused
+        rows.column("wifi_inconsistent", object)[idx[~did]] = True
+        done = idx[did]
+        rows.xy[done] = fused.position_m[did]
+        rows.P[done] = fused.covariance_m2[did]
+        rows.method[done] = "fused"
+        rows.column("fusion_mahalanobis")[done] = fused.mahalanobis[did]
 
-    def _select(self, uwb: _Estimate, wifi: _Estimate, tau: float) -> _Estimate:
-        accuracy = wifi.quality.get("rp_accuracy")
-        use_wifi = uwb.los_count < 3 or (accuracy is not None and accuracy > tau)
-        chosen = wifi if use_wifi else uwb
-        # -inf ("always WiFi") is not JSON: null.
-        return replace(chosen, quality={**chosen.quality, "selection_tau": _finite(tau)})
+    def _select(self, paired, rows: _Rows, models: dict, reports: Sequence[Report]) -> None:
+        """Seed 001's selection: the scan's fix where its predicted RP's accuracy exceeds tau or
+        fewer than 3 ranges are LOS, else Filtered_LSS."""
+        for i, wifi in paired:
+            model = models[reports[i].site_id]
+            tau = self._tau(model)
+            accuracy = wifi[4].get("rp_accuracy")
+            accuracy = np.nan if accuracy is None else float(accuracy)
+            if rows.los_count[i] < 3 or (np.isfinite(accuracy) and accuracy > tau):
+                rows.xy[i], rows.P[i], rows.floor[i], rows.z[i] = wifi[0], wifi[1], wifi[2], wifi[3]
+                rows.method[i], rows.used[i], rows.nlos[i] = "wifi", (), ()
+                for key in list(rows.quality):
+                    rows.quality[key][i] = None if rows.quality[key].dtype == object else np.nan
+                for key, value in wifi[4].items():
+                    rows.column(key, object if isinstance(value, str) else float)[i] = value
+            # -inf ("always WiFi") is not JSON: null.
+            rows.column("selection_tau", object)[i] = float(tau) if np.isfinite(tau) else None
+            rows.selected[i] = True
 
-    def selection_tau(self, model: SiteModel) -> dict:
-        """Seed 001's threshold for ``model``'s site: LOCUS_SELECTION_TAU when set, else the
-        tau :func:`~app.estimation.wifi_models.choose_tau` picks on the survey (once per
-        site model): every WiFi survey scan's out-of-fold DNN fix, paired with the
-        Filtered_LSS fixes of the located UWB survey reports at the same reference point.
-        The UWB side is in-sample for the window SVM (it trained on those windows), which
-        flatters UWB and so errs towards trusting WiFi less. Returns ``{"tau", "source",
-        ...}``."""
+    def _tau(self, model: SiteModel) -> float:
         if self.settings.selection_tau is not None:
-            return {"tau": float(self.settings.selection_tau), "source": "setting"}
-        cached = model.extras.get("selection_tau")
-        if cached is None:
-            cached = model.extras["selection_tau"] = self._survey_tau(model)
-        return cached
+            return float(self.settings.selection_tau)
+        trained = model.trained
+        chosen = None if trained is None else trained.selection_tau
+        from app.locating.training import DEFAULT_SELECTION_TAU
 
-    def _survey_tau(self, model: SiteModel) -> dict:
-        default = {"tau": DEFAULT_SELECTION_TAU, "source": "default"}
-        # (rp_model also holds the accuracy map the online rule uses; tau is chosen without it)
-        if model.rp_model("dnn") is None or not model.located_uwb_survey or model.wifi_fingerprints is None:
-            return default
-        wifi = model.wifi_fingerprints
-        out_of_fold = model.extras["rp_dnn_out_of_fold"]
-        uwb_at = self._survey_uwb_by_point(model)
-        predicted = np.asarray(out_of_fold["predicted"], dtype=object)
-        accuracy = _leave_one_out_accuracy(predicted, predicted == model._rp_labels(wifi))
-        rows, los, e_uwb = [], [], []
-        for i, (x, y) in enumerate(wifi.positions_m):
-            paired = uwb_at.get((round(float(x), 2), round(float(y), 2)))
-            if paired is None or (paired[1] >= 3 and not np.isfinite(paired[0])):
-                continue
-            rows.append(i)
-            e_uwb.append(paired[0])
-            los.append(paired[1])
-        if len(rows) < MIN_TAU_PAIRS:
-            return default
-        rows = np.asarray(rows)
-        e_wifi = np.linalg.norm(out_of_fold["position_m"][rows] - wifi.positions_m[rows], axis=1)
-        tau, report = choose_tau(accuracy[rows], np.array(los), e_wifi, np.array(e_uwb))
-        return {"tau": tau, "source": "survey", "pairs": int(rows.size), "mean_error_m": report["mean_error_m"],
-                "wifi_fraction": report["wifi_fraction"], "curve": report["curve"]}
-
-    def _survey_uwb_by_point(self, model: SiteModel) -> dict[tuple[float, float], tuple[float, int]]:
-        """Filtered_LSS on the located UWB survey reports: per surveyed point (x, y to the
-        centimetre) the mean horizontal error and the median LOS count."""
-        prints = model.located_uwb_survey
-        reports = [UwbReport(model.site_id, "survey", 0.0, tuple(
-            RangeReading(r["anchor_id"], r["distance_m"], r.get("rx_power_dbm"), r.get("fp_power_dbm"),
-                         tuple(r["samples_m"]) if r.get("samples_m") else None) for r in p["ranges"]))
-            for p in prints]
-        truth = np.array([[p["x_m"], p["y_m"]] for p in prints], dtype=float)
-        error_m = np.full(len(reports), np.nan)
-        los_count = np.zeros(len(reports), dtype=int)
-        for floor_id, rows in self._by_floor(model, reports).items():
-            floor = model.floors[floor_id]
-            batch = [reports[i] for i in rows]
-            ranges, rx, fp, heights = self._arrays(model, floor, batch)
-            p_window, window_ranges = self._window_nlos(model, floor, batch, ranges, history=False)
-            screened = self._screen(floor, window_ranges, rx, fp, heights, rule_only=True, p_window=p_window)
-            rows = np.asarray(rows)
-            error_m[rows] = np.linalg.norm(screened.solution.position_m[:, :2] - truth[rows], axis=1)
-            los_count[rows] = (screened.used_mask & ~screened.nlos_mask).sum(axis=1)
-        keys = [(round(float(x), 2), round(float(y), 2)) for x, y in truth]
-        out: dict[tuple[float, float], tuple[float, int]] = {}
-        for key in dict.fromkeys(keys):
-            at = np.array([k == key for k in keys])
-            finite = np.isfinite(error_m[at])
-            out[key] = (float(error_m[at][finite].mean()) if finite.any() else np.nan, int(np.median(los_count[at])))
-        return out
+        return DEFAULT_SELECTION_TAU if chosen is None else float(chosen["tau"])
 
     # Tracking ---------------------------------------------------------------------------
 
-    def _track(self, reports: Sequence[Report], chosen: list[_Estimate | str], models: dict) -> list[_Estimate | str]:
-        out = self._track_ranges(reports, list(chosen), models)
-        rows = [i for i, c in enumerate(chosen) if isinstance(c, _Estimate) and c.P is not None]
-        by_site: dict[str, list[int]] = {}
-        for i in rows:
-            by_site.setdefault(reports[i].site_id, []).append(i)
-        for site_id, indices in by_site.items():
-            tracker = self._trackers.setdefault(site_id, PositionTracker(self.settings.tracker))
-            update = tracker.update(
-                [f"{reports[i].tag_id}@{chosen[i].floor}" for i in indices],
-                np.array([reports[i].timestamp_s for i in indices]),
-                np.stack([chosen[i].xy for i in indices]),
-                np.stack([chosen[i].P + 1e-6 * np.eye(2) for i in indices]),
-            )
-            for k, i in enumerate(indices):
-                if not np.isfinite(update.position_m[k]).all():
-                    continue
-                estimate = chosen[i]
-                # The filter treats fix errors as white, but multipath and NLOS biases repeat
-                # while a tag stands still or walks slowly, and averaging does not remove them:
-                # the stated covariance is the filter's or the fix's, whichever is larger (on
-                # the Kolakowski epochs the filter's alone covered 1% of the errors).
-                P = update.covariance_m2[k]
-                if np.trace(estimate.P) > np.trace(P):
-                    P = estimate.P
-                out[i] = replace(estimate, xy=update.position_m[k], P=P, quality={
-                    **estimate.quality, "tracked": True, "gated": not bool(update.accepted[k]),
-                    "speed_mps": float(np.hypot(*update.velocity_mps[k])),
-                })
-        return out
-
-    def _track_ranges(self, reports: Sequence[Report], chosen: list[_Estimate | str], models: dict) -> list:
-        """Reports with too few ranges for a fix update the tag's track range by range
-        (range-only EKF), as tags that range one anchor at a time need."""
-        rows: list[tuple[int, str, int, float, float]] = []  # (report, floor, column, range, height)
-        for i, (report, estimate) in enumerate(zip(reports, chosen)):
-            if estimate != SolveStatus.TOO_FEW_RANGES.name.lower() or not isinstance(report, UwbReport):
-                continue
-            model = models[report.site_id]
-            height = model.tag_heights_m.get(report.tag_id, self.settings.default_tag_height_m)
-            for reading in report.ranges:
-                where = model.anchor_floor.get(reading.anchor_id)
-                if where is not None:
-                    rows.append((i, where[0], where[1], reading.distance_m, height))
-        if not rows:
-            return chosen
-        for site_id in {reports[r[0]].site_id for r in rows}:
-            mine = [r for r in rows if reports[r[0]].site_id == site_id]
-            model = models[site_id]
-            tracker = self._trackers.setdefault(site_id, PositionTracker(self.settings.tracker))
-            anchors = np.stack([model.floors[floor].anchor_positions_m[col] for _, floor, col, _, _ in mine])
-            update = tracker.update_range(
-                [f"{reports[i].tag_id}@{floor}" for i, floor, _, _, _ in mine],
-                np.array([reports[i].timestamp_s for i, *_ in mine]), anchors,
-                np.array([r[3] for r in mine]), self.settings.range_sigma_m,
-                tag_height_m=np.array([r[4] for r in mine]),
-            )
-            for k, (i, floor, col, _, height) in enumerate(mine):
-                if not np.isfinite(update.position_m[k]).all():
-                    continue
-                chosen[i] = _Estimate(
-                    floor=floor, xy=update.position_m[k], z_m=height, P=update.covariance_m2[k],
-                    method="uwb_ekf", anchors_used=[model.floors[floor].anchor_ids[col]], nlos_anchors=[],
-                    quality={"tracked": True, "gated": not bool(update.accepted[k])},
-                )
-        return chosen
+    def _track(self, model: SiteModel, reports, times: np.ndarray, index: np.ndarray, uwb: np.ndarray,
+               rows: _Rows) -> None:
+        """One time-ordered stream per site: every fix with a covariance, and every range of a
+        UWB report too short for a fix (range-only EKF), in report order."""
+        fixes = index[rows.ok[index] & np.isfinite(rows.P[index]).all(axis=(1, 2))]
+        short = uwb[rows.reason[uwb] == "too_few_ranges"]
+        ranges = [(i, r, model.anchor_floor[r.anchor_id]) for i in short.tolist() for r in reports[i].ranges
+                  if r.anchor_id in model.anchor_floor]
+        if not fixes.size and not ranges:
+            return
+        n_fix, n_range = fixes.size, len(ranges)
+        row = np.concatenate([fixes, np.array([i for i, _, _ in ranges], dtype=np.int64)])
+        order = np.lexsort((np.arange(row.size), row))  # report order (= time order), fixes first
+        row = row[order]
+        is_range = (np.arange(n_fix + n_range) >= n_fix)[order]
+        floors = [rows.floor[i] for i in fixes.tolist()] + [where[0] for _, _, where in ranges]
+        floors = [floors[j] for j in order.tolist()]
+        track_ids = [f"{reports[i].tag_id}@{floor}" for i, floor in zip(row.tolist(), floors)]
+        z = np.zeros((row.size, 2))
+        R = np.broadcast_to(np.eye(2), (row.size, 2, 2)).copy()
+        z[~is_range] = rows.xy[row[~is_range]]
+        R[~is_range] = rows.P[row[~is_range]] + 1e-6 * np.eye(2)
+        anchors = np.zeros((row.size, 3))
+        distances = np.zeros(row.size)
+        heights = np.full(row.size, self.settings.default_tag_height_m)
+        range_items = [ranges[j - n_fix] for j in order.tolist() if j >= n_fix]
+        if range_items:
+            anchors[is_range] = [model.floors[w[0]].anchor_positions_m[w[1]] for _, _, w in range_items]
+            distances[is_range] = [r.distance_m for _, r, _ in range_items]
+            heights[is_range] = [model.tag_heights_m.get(reports[i].tag_id, self.settings.default_tag_height_m)
+                                 for i, _, _ in range_items]
+        tracker = self._trackers.setdefault(model.site_id, PositionTracker(self.settings.tracker))
+        update = tracker.update_mixed(track_ids, times[row], is_range, z_m=z, R_m2=R, anchor_positions_m=anchors,
+                                      ranges_m=distances, range_sigma_m=self.settings.range_sigma_m,
+                                      tag_height_m=heights)
+        for tag_track, i in zip(track_ids, row.tolist()):
+            self._tags[reports[i].tag_id].tracks.add(tag_track)
+        finite = np.isfinite(update.position_m).all(axis=1)
+        tracked, gated, speed = rows.column("tracked", object), rows.column("gated", object), rows.column("speed_mps")
+        # Fixes: the filter treats fix errors as white, but multipath and NLOS biases repeat
+        # while a tag stands still or walks slowly, and averaging does not remove them: the
+        # stated covariance is the filter's or the fix's, whichever is larger (on the
+        # Kolakowski epochs the filter's alone covered 1% of the errors).
+        f = np.flatnonzero(~is_range & finite)
+        i = row[f]
+        P_filter = update.covariance_m2[f]
+        keep_fix = np.trace(rows.P[i], axis1=1, axis2=2) > np.trace(P_filter, axis1=1, axis2=2)
+        rows.xy[i] = update.position_m[f]
+        rows.P[i] = np.where(keep_fix[:, None, None], rows.P[i], P_filter)
+        tracked[i] = True
+        gated[i] = [not a for a in update.accepted[f].tolist()]
+        speed[i] = np.hypot(*update.velocity_mps[f].T)
+        # Ranges: a report's fix is its last range's update (the track after all its ranges).
+        range_pos = np.cumsum(is_range) - 1
+        for j in np.flatnonzero(is_range & finite).tolist():
+            i = int(row[j])
+            _, reading, where = range_items[int(range_pos[j])]
+            rows.ok[i], rows.reason[i] = True, None
+            rows.xy[i], rows.P[i], rows.z[i] = update.position_m[j], update.covariance_m2[j], heights[j]
+            rows.method[i], rows.floor[i], rows.used[i], rows.nlos[i] = "uwb_ekf", where[0], (reading.anchor_id,), ()
+            for key in list(rows.quality):
+                rows.quality[key][i] = None if rows.quality[key].dtype == object else np.nan
+            tracked[i], gated[i] = True, not bool(update.accepted[j])
 
     # Per-tag state and output -----------------------------------------------------------
 
-    def _finish(self, reports: Sequence[Report], chosen: list[_Estimate | str], models: dict) -> LocateResult:
+    def _finish(self, reports: Sequence[Report], times: np.ndarray, rows: _Rows, models: dict) -> LocateResult:
         result = LocateResult()
         computed_at = time.time()
-        for i, (report, estimate) in enumerate(zip(reports, chosen)):
-            if not isinstance(estimate, _Estimate):
-                reason = estimate or "unlocated"
-                result.unfixed[reason] = result.unfixed.get(reason, 0) + 1
-                result.reasons.append(reason)
+        ok = np.flatnonzero(rows.ok)
+        zone_of = np.full(len(reports), None, dtype=object)
+        keys = [(reports[i].site_id, rows.floor[i]) for i in ok.tolist()]
+        groups: dict[tuple, list[int]] = {}
+        for i, key in zip(ok.tolist(), keys):
+            groups.setdefault(key, []).append(i)
+        for (site_id, floor_id), members in groups.items():
+            floor = models[site_id].floors.get(floor_id)
+            if floor is not None and floor.zone_ids:
+                zone_of[members] = floor.zones_of(rows.xy[members])
+        accuracy = np.sqrt(np.maximum(rows.P[:, 0, 0] + rows.P[:, 1, 1], 0.0))
+        qualities = _qualities(rows, ok)
+        reason = rows.reason.tolist()
+        xy, z = rows.xy.tolist(), rows.z.tolist()
+        acc = accuracy.tolist()
+        for i in range(len(reports)):
+            if reason[i] is not None:
+                result.unfixed[reason[i]] = result.unfixed.get(reason[i], 0) + 1
+                result.reasons.append(reason[i])
                 continue
-            model = models[report.site_id]
-            floor = model.floors.get(estimate.floor)
-            zone = floor.zones_of(estimate.xy[None])[0] if floor else None
-            accuracy = estimate.accuracy_m
+            report = reports[i]
+            a = acc[i]
             fix = Fix(
-                tag_id=report.tag_id, site_id=report.site_id, floor=estimate.floor,
-                x_m=float(estimate.xy[0]), y_m=float(estimate.xy[1]), z_m=float(estimate.z_m),
-                accuracy_m=accuracy if accuracy is None or np.isfinite(accuracy) else None,
-                method=estimate.method, anchors_used=estimate.anchors_used, nlos_anchors=estimate.nlos_anchors,
-                zone_id=zone, timestamp=report.timestamp_s, computed_at=computed_at,
-                quality=_quality(estimate),
+                tag_id=report.tag_id, site_id=report.site_id, floor=rows.floor[i], x_m=xy[i][0], y_m=xy[i][1],
+                z_m=z[i], accuracy_m=a if a == a and a != float("inf") else None, method=rows.method[i],
+                anchors_used=list(rows.used[i] or ()), nlos_anchors=list(rows.nlos[i] or ()), zone_id=zone_of[i],
+                timestamp=report.timestamp_s, computed_at=computed_at, quality=qualities[i],
             )
-            self._zone_events(self._tags.setdefault(report.tag_id, _TagState()), fix, model, result.events)
+            self._zone_events(self._state(report.tag_id, times[i]), fix, models[report.site_id], result.events)
             result.fixes.append(fix)
             result.report_indices.append(i)
             result.reasons.append(None)
@@ -781,39 +697,82 @@ class MethodEngine:
                                     fix.floor, "enter", fix.timestamp))
         state.zone_id, state.floor = fix.zone_id, fix.floor
 
-    def forget_tag(self, tag_id: str) -> None:
-        self._tags.pop(tag_id, None)
+    def _evict(self) -> None:
+        """Drop the state of tags silent for ``tag_idle_s`` of report time (the newest report
+        seen is the clock, so a replay and the live server evict alike)."""
+        horizon = self._newest_s - self.settings.tag_idle_s
+        while self._tags:
+            tag_id, state = next(iter(self._tags.items()))
+            if state.last_s >= horizon:
+                break
+            self._drop(tag_id)
+
+    def _drop(self, tag_id: str) -> None:
+        state = self._tags.pop(tag_id, None)
+        if state is None:
+            return
         for tracker in self._trackers.values():
-            for track_id in [t for t in tracker.track_ids if t.startswith(f"{tag_id}@")]:
+            for track_id in state.tracks:
                 tracker.forget(track_id)
 
-
-def _quality(estimate: _Estimate) -> dict:
-    """What the estimator knows about a fix beyond CONTRACT §4's fields: its 2x2 horizontal
-    covariance (m2), and where the method gives them GDOP, residual RMS, tracking flags."""
-    quality = dict(estimate.quality)
-    if estimate.P is not None and np.isfinite(estimate.P).all():
-        quality["covariance_m2"] = [[round(float(v), 8) for v in row] for row in estimate.P]
-    return quality
+    def forget_tag(self, tag_id: str) -> None:
+        self._drop(tag_id)
 
 
-def _leave_one_out_accuracy(predicted: np.ndarray, correct: np.ndarray) -> np.ndarray:
-    """Each scan's predicted-RP accuracy (seed 001 eq. 1 "by predicted") counted without the
-    scan itself, NaN where no other scan was predicted as that RP: with a few scans per RP the
-    accuracy counted with the scan rewards exactly the scans it was right on, and a tau chosen
-    on it would trust WiFi too much."""
-    totals: dict = {}
-    for rp, ok in zip(predicted.tolist(), correct.tolist()):
-        n, right = totals.get(rp, (0, 0))
-        totals[rp] = (n + 1, right + int(ok))
-    out = np.full(predicted.size, np.nan)
-    for i, (rp, ok) in enumerate(zip(predicted.tolist(), correct.tolist())):
-        n, right = totals[rp]
-        if n > 1:
-            out[i] = (right - int(ok)) / (n - 1)
+def _qualities(rows: _Rows, ok: np.ndarray) -> list[dict | None]:
+    """Each fixed row's quality figures (CONTRACT §4's fields aside): its 2x2 horizontal
+    covariance (m2) and, where the method gives them, GDOP, residual RMS, tracking flags."""
+    out: list[dict | None] = [None] * rows.ok.size
+    cov = np.round(rows.P[ok], 8).tolist()
+    finite_cov = np.isfinite(rows.P[ok]).all(axis=(1, 2)).tolist()
+    columns = []
+    for key, values in rows.quality.items():
+        column = values[ok].tolist()
+        if values.dtype == object:
+            # selection_tau may be None (-inf, "always WiFi", is not JSON) where it was chosen
+            present = rows.selected[ok].tolist() if key == "selection_tau" else [v is not None for v in column]
+        else:
+            present = np.isfinite(values[ok]).tolist()
+        columns.append((key, column, present))
+    for k, i in enumerate(ok.tolist()):
+        q = {key: column[k] for key, column, present in columns if present[k]}
+        if finite_cov[k]:
+            q["covariance_m2"] = cov[k]
+        out[i] = q
     return out
 
 
-def _finite(value) -> float | None:
-    value = float(value)
-    return value if np.isfinite(value) else None
+@dataclass(frozen=True)
+class _Layout:
+    """A site's anchors as columns of one batch matrix, floor by floor."""
+
+    floor_ids: tuple[str, ...]
+    column: dict[str, int]
+    n_columns: int
+    floor_of_column: np.ndarray
+    columns_of_floor: tuple[np.ndarray, ...]
+    vote_order: np.ndarray  # floor indices in id order: the tie-break of the floor vote
+
+
+_LAYOUTS: dict[int, tuple[SiteModel, _Layout]] = {}
+
+
+def _layout(model: SiteModel) -> _Layout:
+    cached = _LAYOUTS.get(id(model))
+    if cached is not None and cached[0] is model:
+        return cached[1]
+    floor_ids = tuple(model.floors)
+    column, floor_of, per_floor, start = {}, [], [], 0
+    for f, floor_id in enumerate(floor_ids):
+        ids = model.floors[floor_id].anchor_ids
+        for j, anchor_id in enumerate(ids):
+            column[anchor_id] = start + j
+        floor_of += [f] * len(ids)
+        per_floor.append(np.arange(start, start + len(ids)))
+        start += len(ids)
+    layout = _Layout(floor_ids, column, start, np.array(floor_of, dtype=np.int64), tuple(per_floor),
+                     np.array(sorted(range(len(floor_ids)), key=lambda f: floor_ids[f]), dtype=np.int64))
+    if len(_LAYOUTS) > 256:
+        _LAYOUTS.clear()
+    _LAYOUTS[id(model)] = (model, layout)
+    return layout

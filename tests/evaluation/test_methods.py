@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from app.evaluation.runner import build_site, evaluate
-from app.locating.engine import METHODS
+from app.estimation.methods import METHODS
 from app.simulation import scenarios
 
 
@@ -95,38 +95,38 @@ def test_window_svm_needs_windows_and_falls_back_to_the_rule_without_them(lobby)
 
 
 def test_survey_windows_are_labelled_by_their_excess_over_the_true_distance(lobby):
-    from app.locating.site_model import NLOS_LABEL_EXCESS_M, SVM_WINDOW
+    from app.estimation.los_classifiers import NLOS_LABEL_EXCESS_M, SVM_WINDOW, survey_windows
 
     doc, train, _ = lobby
-    _doc, model = build_site(doc, train, settings=_with("window_svm"))
-    prints = [{"zone": line["zone"], "distances_m": [], "x_m": line["x_m"], "y_m": line["y_m"],
-               "ranges": line["ranges"]} for line in train if line["kind"] == "uwb_fingerprint" and "ranges" in line]
-    windows, labels, anchors = model.survey_windows(prints)
-    assert windows.shape == (len(anchors), SVM_WINDOW) and 0.1 < labels.mean() < 0.9
+    _doc, model = build_site(doc, train, settings=_with("window_svm"), method="filtered_lss")
+    prints = [line for line in train if line["kind"] == "uwb_fingerprint" and "ranges" in line]
     row = prints[0]
     reading = row["ranges"][0]
     floor_id, col = model.anchor_floor[reading["anchor_id"]]
     true_m = float(np.linalg.norm(model.floors[floor_id].anchor_positions_m[col] - [row["x_m"], row["y_m"], 1.0]))
+    windows, labels, links = survey_windows([np.array(reading["samples_m"])], np.array([true_m]))
+    assert windows.shape == (len(reading["samples_m"]) // SVM_WINDOW, SVM_WINDOW) and (links == 0).all()
     assert labels[0] == (np.mean(reading["samples_m"][:SVM_WINDOW]) - true_m > NLOS_LABEL_EXCESS_M)
-    model.fit_surveys()
-    assert model.window_svm is not None and model.extras["window_svm"]["windows"] == len(windows)
+    info = model.trained.info["window_svm"]
+    assert model.trained.window_svm is not None and 0.1 < info["nlos_share"] < 0.9
+    n_links = sum(len(r["samples_m"]) // SVM_WINDOW for line in prints for r in line["ranges"])
+    assert info["windows"] == n_links
 
 
 def test_selection_tau_is_chosen_on_the_survey_unless_set(lobby):
-    from app.locating.engine import Engine, EngineSettings
+    from app.config import Settings
 
     doc, train, _ = lobby
-    _doc, model = build_site(doc, train, settings=_with("window_svm"))
-    model.fit_surveys()
-    chosen = Engine(lambda _: model, EngineSettings(method="selection", nlos_classifier="window_svm"))
-    tau = chosen._engine("selection").selection_tau(model)
+    _doc, model = build_site(doc, train, settings=_with("window_svm"), method="selection")
+    tau = model.trained.selection_tau
     assert tau["source"] == "survey" and tau["pairs"] >= 100
     errors = [e for _, e in tau["curve"]]
     # The chosen tau is the curve's minimum: no worse than always-WiFi (tau = -inf, the
     # first point) or trusting WiFi least (the largest tau).
     assert tau["mean_error_m"] == min(errors) <= min(errors[0], errors[-1])
-    fixed = Engine(lambda _: model, EngineSettings(method="selection", selection_tau=0.8))
-    assert fixed._engine("selection").selection_tau(model) == {"tau": 0.8, "source": "setting"}
+    _doc, fixed = build_site(doc, train, settings=Settings(database_url="sqlite://", selection_tau=0.8),
+                             method="selection")
+    assert fixed.trained.selection_tau == {"tau": 0.8, "source": "setting"}
 
 
 def _as_single_ranges(line: dict, *, dt_s: float) -> list[dict]:

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from app.deployment.schemas import DeploymentDocument
 from app.locating.engine import Engine, EngineSettings
 from app.locating.reports import RangeReading, UwbReport, WifiScanReport
 from app.locating.site_model import SiteModel
+from app.locating.training import train_site
 from tests.factories import ranges_for, rss_for, square_room_deployment
 
 
@@ -20,8 +20,14 @@ def engine_for(doc: dict, *, method: str = "auto", fingerprints: bool = True) ->
         for x in range(1, 10):
             for y in range(1, 10):
                 prints.append({"floor": "f0", "x_m": float(x), "y_m": float(y), "rss": rss_for(doc, x, y)})
-    model = SiteModel.build(DeploymentDocument.model_validate(doc), wifi_fingerprints=prints)
-    return Engine(lambda site_id: model, EngineSettings(method=method))
+    settings = EngineSettings(method=method)
+    model = site_of(doc)
+    model.trained = train_site(model, prints, [], settings=settings, methods={method})
+    return Engine(lambda site_id: model, settings)
+
+
+def site_of(doc: dict) -> SiteModel:
+    return SiteModel.from_deployment(doc)
 
 
 def uwb(doc, tag, x, y, t, **kw) -> UwbReport:
@@ -112,7 +118,7 @@ def test_a_retrained_nlos_model_is_loaded_from_its_file(tmp_path, doc):
     path.write_text(json.dumps(changed))
     settings = EngineSettings.from_settings(Settings(database_url="sqlite://", nlos_classifier="diagnostics",
                                                      nlos_model_path=str(path)), method="uwb")
-    model = SiteModel.build(DeploymentDocument.model_validate(doc))
+    model = site_of(doc)
     readings = tuple(RangeReading(r["anchor_id"], r["distance_m"], -80.0, -81.0) for r in ranges_for(doc, 4.0, 6.0))
     fix = Engine(lambda s: model, settings).locate([UwbReport("eng", "t", 1.0, readings)]).fixes[0]
     assert sorted(fix.nlos_anchors) == ["A1", "A2", "A3", "A4"] and fix.method == "uwb_nlos"
@@ -134,7 +140,7 @@ def test_a_tracked_fix_never_claims_more_than_the_fix_it_was_given(doc):
 
 def test_each_site_is_located_with_its_own_nlos_classifier():
     docs = [square_room_deployment(name) for name in ("plain", "svm")]
-    models = {d["site"]["id"]: SiteModel.build(DeploymentDocument.model_validate(d)) for d in docs}
+    models = {d["site"]["id"]: site_of(d) for d in docs}
     models["svm"].nlos_classifier = "window_svm"
     engine = Engine(models.get, EngineSettings(method="filtered_lss"))
     result = engine.locate([uwb(docs[0], "a", 3, 3, 1.0), uwb(docs[1], "b", 3, 3, 1.0)])
@@ -143,7 +149,7 @@ def test_each_site_is_located_with_its_own_nlos_classifier():
 
 
 def test_tau_counts_each_scans_rp_accuracy_without_the_scan():
-    from app.locating.engine import _leave_one_out_accuracy
+    from app.estimation.wifi_models import leave_one_out_rp_accuracy as _leave_one_out_accuracy
 
     predicted = np.array(["a", "a", "a", "b"], dtype=object)
     accuracy = _leave_one_out_accuracy(predicted, np.array([True, True, False, True]))

@@ -19,6 +19,7 @@ from app.positions.endpoints import router as positions_router
 from app.services import Services
 from app.streaming.endpoints import router as stream_router
 from app.survey.endpoints import router as survey_router
+from app.training.endpoints import router as models_router
 
 STATIC_DIR = Path(__file__).resolve().parents[1] / "static"
 log = logging.getLogger("locus")
@@ -46,7 +47,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     install_error_handlers(app)
     # The deployment router ends in catch-all /sites/{site_id}/{collection} routes: it goes last.
-    for router in (ingestion_router, positions_router, survey_router, stream_router, deployment_router):
+    for router in (ingestion_router, positions_router, survey_router, stream_router, models_router, deployment_router):
         app.include_router(router)
 
     @app.get("/api/v1/health", tags=["health"])

@@ -1,27 +1,49 @@
-"""SiteModels per site, rebuilt when the site's version moves.
+"""SiteModels per site, rebuilt when the site's version moves; survey models trained beside.
 
 Every change to a deployment or survey bumps ``sites.version``; the cache re-reads that one
 integer at most every ``recheck_s`` per site, so several workers see each other's edits
 within that time, and edits made in this process are seen at once (``invalidate``).
+
+A new version's arrays are built at once (cheap: ingestion validates against them); its
+survey models are fitted by the :class:`~app.locating.training.Trainer` in the background,
+and until they swap in the previous version's models keep serving wherever the deployment's
+geometry is unchanged (a new survey line, a renamed zone), so locating never waits.
+
+The cache reads storage only through ``source`` (``version``, ``site`` and ``survey`` of a
+site id, plain data; :class:`app.training.service.DatabaseSource` in the server).
 """
 
 from __future__ import annotations
 
 import threading
 import time
+from dataclasses import replace
+from typing import Protocol
 
-from app.deployment import repository as deployment_repository
 from app.locating.site_model import SiteModel
-from app.storage.db import Database
-from app.survey import repository as survey_repository
+from app.locating.training import Trainer, TrainedModels, train_site
+
+
+class SiteSource(Protocol):
+    def version(self, site_id: str) -> int | None: ...
+
+    def site(self, site_id: str) -> dict | None:
+        """{"version", "deployment" (the file's JSON form), "method", "nlos_classifier"}."""
+
+    def survey(self, site_id: str) -> tuple[list[dict], list[dict]]:
+        """(WiFi rows, UWB rows) as ``SiteModel.wifi_survey`` / ``floor_survey`` read them."""
 
 
 class SiteCache:
-    def __init__(self, db: Database, *, wifi_neighbors: int = 3, recheck_s: float = 1.0):
-        self._db = db
-        self._wifi_neighbors = wifi_neighbors
+    def __init__(self, source: SiteSource, *, settings, recheck_s: float = 1.0, trainer: Trainer | None = None):
+        """``settings``: the engine's :class:`~app.locating.engine.EngineSettings`, the same
+        object the engine runs with, so every setting reaches the survey models too."""
+        self._source = source
+        self._settings = settings
         self._recheck_s = recheck_s
+        self.trainer = trainer or Trainer()
         self._models: dict[str, tuple[SiteModel, float]] = {}
+        self._trained: dict[str, TrainedModels] = {}
         self._lock = threading.Lock()
 
     def get(self, site_id: str) -> SiteModel | None:
@@ -31,25 +53,59 @@ class SiteCache:
             return cached[0]
         with self._lock:
             cached = self._models.get(site_id)
-            with self._db.sessions() as session:
-                version = deployment_repository.site_version(session, site_id)
-                if version is None:
-                    self._models.pop(site_id, None)
-                    return None
-                if cached is not None and cached[0].version == version:
-                    self._models[site_id] = (cached[0], now)
-                    return cached[0]
-                site = deployment_repository.get_site(session, site_id)
-                doc = deployment_repository.load_document(session, site)
-                wifi = survey_repository.wifi_fingerprints(session, site_id)
-                uwb = survey_repository.uwb_fingerprints(session, site_id)
-                own = deployment_repository.site_settings(session, site_id)
-            model = SiteModel.build(
-                doc, version=version, wifi_fingerprints=wifi, uwb_fingerprints=uwb,
-                wifi_neighbors=self._wifi_neighbors, method=own["method"], nlos_classifier=own["nlos_classifier"],
-            )
+            version = self._source.version(site_id)
+            if version is None:
+                self._models.pop(site_id, None)
+                self._trained.pop(site_id, None)
+                return None
+            if cached is not None and cached[0].version == version:
+                self._models[site_id] = (cached[0], now)
+                return cached[0]
+            record = self._source.site(site_id)
+            if record is None:
+                return None
+            model = SiteModel.from_deployment(record["deployment"], version=record["version"],
+                                              method=record["method"], nlos_classifier=record["nlos_classifier"])
             self._models[site_id] = (model, now)
+            previous = self._trained.get(site_id)
+            methods = self._methods(model)
+            if previous is not None and previous.geometry_key == model.geometry_key():
+                model.trained = previous  # serves until the new fit swaps in
+                if previous.site_version == model.version and methods <= previous.methods:
+                    return model
+            self._schedule(model, methods)
             return model
+
+    def _methods(self, model: SiteModel) -> frozenset[str]:
+        return frozenset({self._settings.method, model.method or self._settings.method})
+
+    def _schedule(self, model: SiteModel, methods: frozenset[str]) -> None:
+        settings = replace(self._settings, nlos_classifier=model.nlos_classifier or self._settings.nlos_classifier)
+
+        def job() -> TrainedModels:
+            wifi, uwb = self._source.survey(model.site_id)
+            return train_site(model, wifi, uwb, settings=settings, methods=methods)
+
+        def install(trained: TrainedModels) -> None:
+            model.trained = trained  # one assignment: the engine sees old or new, whole
+            with self._lock:
+                self._trained[model.site_id] = trained
+
+        self.trainer.submit(model, job, install)
+
+    def status(self, site_id: str) -> dict | None:
+        """The site's model status (``GET /api/v1/sites/{site_id}/models``), None if unknown."""
+        model = self.get(site_id)
+        if model is None:
+            return None
+        out = self.trainer.status(site_id).to_dict(site_id)
+        out["site_version"] = model.version
+        return out
+
+    def wait_trained(self, site_id: str, timeout_s: float | None = None) -> None:
+        """Block until the site's latest training finished (tests, scripts)."""
+        self.get(site_id)
+        self.trainer.wait(site_id, timeout_s)
 
     def invalidate(self, site_id: str | None = None) -> None:
         with self._lock:
@@ -57,3 +113,6 @@ class SiteCache:
                 self._models.clear()
             else:
                 self._models.pop(site_id, None)
+
+    def close(self) -> None:
+        self.trainer.shutdown()

@@ -1,0 +1,33 @@
+"""Where the site cache reads a site from: the database, as plain data (the deployment
+file's JSON form and survey rows), so ``locating/`` never touches storage or pydantic."""
+
+from __future__ import annotations
+
+from app.deployment import repository as deployment_repository
+from app.storage.db import Database
+from app.survey import repository as survey_repository
+
+
+class DatabaseSource:
+    """``SiteSource`` over the database (each call in its own session)."""
+
+    def __init__(self, db: Database):
+        self._db = db
+
+    def version(self, site_id: str) -> int | None:
+        with self._db.sessions() as session:
+            return deployment_repository.site_version(session, site_id)
+
+    def site(self, site_id: str) -> dict | None:
+        with self._db.sessions() as session:
+            site = deployment_repository.get_site(session, site_id)
+            if site is None:
+                return None
+            doc = deployment_repository.load_document(session, site)
+            own = deployment_repository.site_settings(session, site_id)
+            return {"version": site.version, "deployment": doc.dump(), **own}
+
+    def survey(self, site_id: str) -> tuple[list[dict], list[dict]]:
+        with self._db.sessions() as session:
+            return (survey_repository.wifi_fingerprints(session, site_id),
+                    survey_repository.uwb_fingerprints(session, site_id))

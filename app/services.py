@@ -12,6 +12,7 @@ from app.positions import repository as positions_repository
 from app.storage.db import Database, migrate_to_head
 from app.streaming.bus import LocalBus, RedisBus
 from app.streaming.hub import Hub
+from app.training.service import DatabaseSource
 
 
 @dataclass
@@ -27,7 +28,9 @@ class Services:
     def create(cls, settings: Settings) -> Services:
         db = Database(settings.database_url)
         migrate_to_head(db.engine)
-        sites = SiteCache(db, wifi_neighbors=settings.wifi_neighbors, recheck_s=settings.site_cache_recheck_s)
+        # One EngineSettings for the engine and the survey models it trains: every setting reaches both.
+        engine_settings = EngineSettings.from_settings(settings)
+        sites = SiteCache(DatabaseSource(db), settings=engine_settings, recheck_s=settings.site_cache_recheck_s)
         hub = Hub(
             queue_frames=settings.stream_queue_frames,
             max_fixes_per_frame=settings.stream_max_fixes_per_frame,
@@ -40,7 +43,7 @@ class Services:
                 positions_repository.insert_fixes(session, result.fixes)
 
         locator = Locator(
-            Engine(sites.get, EngineSettings.from_settings(settings, method=settings.method)),
+            Engine(sites.get, engine_settings),
             store=store,
             publish=bus.publish,
             batch_max=settings.locate_batch_max,
@@ -53,5 +56,6 @@ class Services:
 
     async def stop(self) -> None:
         await self.locator.stop()
+        self.sites.close()
         await self.bus.close()
         self.db.dispose()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import json
 
 import httpx
@@ -89,6 +91,11 @@ def test_a_server_with_window_svms_locates_as_locus_eval_does(database_url, site
             assert c.put(f"/api/v1/sites/{site_id}/deployment", json=doc).status_code == 200
             r = post_lines(c, site_id, train)
             assert r.status_code == 200, r.text
+            # The survey's SVMs are trained in the background: report when they serve.
+            deadline = time.monotonic() + 60
+            while (status := c.get(f"/api/v1/sites/{site_id}/models").json())["status"] != "ready":
+                assert status["status"] != "failed" and time.monotonic() < deadline, status
+                time.sleep(0.05)
             reports = [{k: v for k, v in line.items() if k not in ("kind", "truth")} for line in test]
             assert c.post("/api/v1/measurements/uwb", json=reports).status_code == 202
             drain(live)

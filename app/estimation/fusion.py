@@ -14,6 +14,7 @@ neighbouring room — and the tighter estimate is kept alone.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from scipy.stats import chi2
@@ -31,6 +32,12 @@ class FusedEstimate:
     covariance_m2: np.ndarray
     fused: np.ndarray
     mahalanobis: np.ndarray
+
+
+@lru_cache(maxsize=8)
+def _gate(probability: float) -> float:
+    """The chi-square (2 dof) quantile of the consistency gate (scipy's ppf costs ~1 ms)."""
+    return float(chi2.ppf(probability, 2))
 
 
 def isotropic_covariance(accuracy_m: np.ndarray) -> np.ndarray:
@@ -75,7 +82,7 @@ def fuse_positions(x1_m, P1_m2, x2_m, P2_m2, *, gate_probability: float = 0.999)
         Pa, Pb = P1[both], P2[both]
         diff = a - b
         d2[both] = np.einsum("ni,nij,nj->n", diff, np.linalg.inv(Pa + Pb), diff)
-        consistent = d2[both] <= chi2.ppf(gate_probability, 2)
+        consistent = d2[both] <= _gate(float(gate_probability))
         Ia, Ib = np.linalg.inv(Pa), np.linalg.inv(Pb)
         P = np.linalg.inv(Ia + Ib)
         x = np.einsum("nij,nj->ni", P, np.einsum("nij,nj->ni", Ia, a) + np.einsum("nij,nj->ni", Ib, b))

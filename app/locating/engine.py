@@ -613,7 +613,9 @@ class MethodEngine:
             distances[is_range] = [r.distance_m for _, r, _ in range_items]
             heights[is_range] = [model.tag_heights_m.get(reports[i].tag_id, self.settings.default_tag_height_m)
                                  for i, _, _ in range_items]
-        tracker = self._trackers.setdefault(model.site_id, PositionTracker(self.settings.tracker))
+        tracker = self._trackers.get(model.site_id)
+        if tracker is None:
+            tracker = self._trackers[model.site_id] = PositionTracker(self.settings.tracker)
         update = tracker.update_mixed(track_ids, times[row], is_range, z_m=z, R_m2=R, anchor_positions_m=anchors,
                                       ranges_m=distances, range_sigma_m=self.settings.range_sigma_m,
                                       tag_height_m=heights)

@@ -1,0 +1,102 @@
+"""The engine against the core's bare solver on the same reports, measured in the same run.
+
+    .venv/bin/python bench/engine.py --json
+
+10,000 simulated 8-anchor LOS reports (sigma 3.5 cm, rx - fp powers of a LOS channel) from
+1,000 tags, given to ``Engine.locate`` in the locator's batches of 2,048, for ``auto`` (the
+ladder through the Kalman tracker; the site has no survey, so the LOS screen fixes) and
+``uwb`` (the screen alone). The peer is the core's estimator the method runs, on the same
+reports already in arrays: ``ScreenedUwb.predict`` (``locate_uwb``: the power screen and
+one batched ``solve_ranges``). The ratio engine / solver is what the engine's own work
+(reports to arrays, floors, per-tag state, tracking, zones, fixes) leaves of the core's
+speed. Each figure is the median of ``--repeats`` runs; nothing asserts on them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from app.estimation.contract import RangeBatch  # noqa: E402
+from app.estimation.methods import build  # noqa: E402
+from app.locating.engine import Engine, EngineSettings  # noqa: E402
+from app.locating.reports import RangeReading, UwbReport  # noqa: E402
+from app.locating.site_model import SiteModel  # noqa: E402
+
+ANCHORS = np.array([[0, 0, 2], [10, 0, 2], [10, 8, 2], [0, 8, 2], [5, 0, 2], [10, 4, 2], [5, 8, 2], [0, 4, 2]],
+                   dtype=float)
+BATCH = 2048
+
+
+def deployment() -> dict:
+    return {
+        "version": 1, "site": {"id": "bench", "name": "bench"},
+        "floors": [{"id": "f0", "level": 0, "floorplan": {"width_m": 10.0, "height_m": 8.0}}],
+        "anchors": [{"id": f"A{j}", "index": j, "floor": "f0", "x_m": x, "y_m": y, "z_m": z, "role": "primary"}
+                    for j, (x, y, z) in enumerate(ANCHORS.tolist())],
+        "zones": [{"id": "west", "floor": "f0", "polygon": [[0, 0], [5, 0], [5, 8], [0, 8]]},
+                  {"id": "east", "floor": "f0", "polygon": [[5, 0], [10, 0], [10, 8], [5, 8]]}],
+    }
+
+
+def simulate(n_reports: int, *, n_tags: int = 1000, sigma_m: float = 0.035, seed: int = 0):
+    """Reports in time order (each tag reports every n_tags / 100 s), and the same as arrays."""
+    rng = np.random.default_rng(seed)
+    truth = np.column_stack([rng.uniform(0.5, 9.5, n_reports), rng.uniform(0.5, 7.5, n_reports), np.ones(n_reports)])
+    ranges = np.linalg.norm(truth[:, None, :] - ANCHORS[None], axis=2) + rng.normal(0.0, sigma_m, (n_reports, 8))
+    rx = rng.normal(-80.0, 2.0, (n_reports, 8))
+    fp = rx - rng.uniform(0.5, 2.5, (n_reports, 8))  # LOS: the first path carries the power
+    ids = [f"A{j}" for j in range(8)]
+    reports = [UwbReport("bench", f"tag-{i % n_tags}", 1_000.0 + 0.01 * i, tuple(
+        RangeReading(ids[j], float(ranges[i, j]), float(rx[i, j]), float(fp[i, j])) for j in range(8)))
+        for i in range(n_reports)]
+    return reports, RangeBatch.of(ranges, rx_power_dbm=rx, fp_power_dbm=fp, tag_height_m=1.0)
+
+
+def bench(method: str, n_reports: int, repeats: int) -> dict:
+    model = SiteModel.from_deployment(deployment())
+    reports, arrays = simulate(n_reports)
+    settings = EngineSettings(method=method)
+    solver = build("uwb", settings.estimator_settings()).fit(model.floor_survey(model.floors["f0"], [],
+                                                                                 tag_height_m=1.0))
+    engine_s, solver_s, fixes = [], [], 0
+    for _ in range(repeats):
+        engine = Engine(lambda site_id: model, settings)  # fresh per-tag state each run
+        t0 = time.perf_counter()
+        fixes = sum(len(engine.locate(reports[s:s + BATCH]).fixes) for s in range(0, n_reports, BATCH))
+        engine_s.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        for s in range(0, n_reports, BATCH):
+            solver.predict(arrays.take(slice(s, s + BATCH)))
+        solver_s.append(time.perf_counter() - t0)
+    engine_rate = n_reports / float(np.median(engine_s))
+    solver_rate = n_reports / float(np.median(solver_s))
+    return {"engine_reports_per_s": round(engine_rate), "solver_reports_per_s": round(solver_rate),
+            "ratio": round(engine_rate / solver_rate, 3), "fixes": fixes, "n_reports": n_reports}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--reports", type=int, default=10_000)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args(argv)
+    result = {method: bench(method, args.reports, args.repeats) for method in ("auto", "uwb")}
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for method, figures in result.items():
+            print(f"[{method}] " + ", ".join(f"{k} {v}" for k, v in figures.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

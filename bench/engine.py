@@ -48,9 +48,15 @@ def deployment() -> dict:
 
 
 def simulate(n_reports: int, *, n_tags: int = 1000, sigma_m: float = 0.035, seed: int = 0):
-    """Reports in time order (each tag reports every n_tags / 100 s), and the same as arrays."""
+    """Reports in time order, 100 a second from ``n_tags`` tags each walking at about 1 m/s
+    round a point of its own (so a tag's fixes are a track, not jumps), and the same as
+    arrays."""
     rng = np.random.default_rng(seed)
-    truth = np.column_stack([rng.uniform(0.5, 9.5, n_reports), rng.uniform(0.5, 7.5, n_reports), np.ones(n_reports)])
+    home = np.column_stack([rng.uniform(1.5, 8.5, n_tags), rng.uniform(1.5, 6.5, n_tags)])
+    t = 0.01 * np.arange(n_reports)
+    tag = np.arange(n_reports) % n_tags
+    phase = rng.uniform(0, 2 * np.pi, n_tags)[tag]
+    truth = np.column_stack([home[tag, 0] + np.cos(t + phase), home[tag, 1] + np.sin(t + phase), np.ones(n_reports)])
     ranges = np.linalg.norm(truth[:, None, :] - ANCHORS[None], axis=2) + rng.normal(0.0, sigma_m, (n_reports, 8))
     rx = rng.normal(-80.0, 2.0, (n_reports, 8))
     fp = rx - rng.uniform(0.5, 2.5, (n_reports, 8))  # LOS: the first path carries the power

@@ -26,9 +26,12 @@ runs one engine per process behind a single consumer.
 
 from __future__ import annotations
 
+import gc
 import json
 import time
 from collections import OrderedDict, deque
+from itertools import repeat
+from operator import attrgetter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -50,6 +53,7 @@ EXCLUDED_UWB = "method_excludes_uwb"
 EXCLUDED_WIFI = "method_excludes_wifi"
 SUPERSEDED = "uwb_preferred"
 NOT_SCORED = frozenset({EXCLUDED_UWB, EXCLUDED_WIFI, SUPERSEDED})
+_READING = attrgetter("anchor_id", "distance_m", "rx_power_dbm", "fp_power_dbm")
 REASONS = {SolveStatus.NO_SIGNAL: "no_ap_in_common", SolveStatus.NOT_FITTED: "no_survey_model"}
 
 
@@ -268,6 +272,19 @@ class Engine:
 
     def locate(self, reports: Sequence[Report]) -> LocateResult:
         """Fixes for ``reports`` (in time order), with zone events."""
+        # A batch allocates a handful of container objects per report (a fix, its lists and
+        # quality dict), none of them cyclic. Left on, the cyclic collector would run dozens of
+        # times per batch of 2,048 and traverse every live object each time (4 us of the ~6
+        # per fix); paused, it runs once when the batch is done.
+        paused = gc.isenabled()
+        gc.disable()
+        try:
+            return self._locate(reports)
+        finally:
+            if paused:
+                gc.enable()
+
+    def _locate(self, reports: Sequence[Report]) -> LocateResult:
         by_method: dict[tuple[str, str], list[int]] = {}
         keys: dict[str, tuple[str, str]] = {}
         for i, report in enumerate(reports):
@@ -351,7 +368,8 @@ class MethodEngine:
             uwb_rows[site_id] = index[is_uwb]
             self._ranging(model, reports, index[is_uwb], rows)
             self._scans(model, reports, index[~is_uwb], rows)
-        paired = self._pair(reports, times, rows)
+        states: list[_TagState] = []
+        paired = self._pair(reports, times, rows, states)
         if self.spec.combine == "fuse":
             self._fuse(paired, rows)
         elif self.spec.combine == "select":
@@ -359,7 +377,7 @@ class MethodEngine:
         if self.spec.tracking:
             for site_id, model in models.items():
                 self._track(model, reports, times, np.asarray(by_site[site_id]), uwb_rows[site_id], rows)
-        result = self._finish(reports, times, rows, models)
+        result = self._finish(reports, states, rows, models)
         self._newest_s = max(self._newest_s, float(times.max()))
         self._evict()
         return result
@@ -388,24 +406,25 @@ class MethodEngine:
             return
         layout = _layout(model)
         batch = [reports[i] for i in index.tolist()]
-        flat = [(k, r.anchor_id, r.distance_m, r.rx_power_dbm, r.fp_power_dbm)
-                for k, report in enumerate(batch) for r in report.ranges]
         nb = len(batch)
-        if not flat:
+        # Attribute by attribute over the readings (no tuple per reading: fewer allocations).
+        readings = [r for report in batch for r in report.ranges]
+        if not readings:
             rows.fail(index, "no_anchor_on_floor")
             return
-        ks, anchor_ids, distances, rx, fp = zip(*flat)
-        column = np.fromiter((layout.column.get(a, -1) for a in anchor_ids), dtype=np.int64, count=len(flat))
+        lookup = layout.column.get
+        anchor_ids, distances, rx, fp = zip(*map(_READING, readings))
+        column = np.fromiter(map(lookup, anchor_ids, repeat(-1)), dtype=np.int64, count=len(readings))
         known = column >= 0
-        k = np.asarray(ks, dtype=np.int64)[known]
+        k = np.repeat(np.arange(nb), [len(report.ranges) for report in batch])[known]
         c = column[known]
         width = layout.n_columns
         ranges = np.full((nb, width), np.nan)
         rx_dbm = np.full((nb, width), np.nan)
         fp_dbm = np.full((nb, width), np.nan)
-        ranges[k, c] = np.asarray(distances, dtype=float)[known]
-        rx_dbm[k, c] = np.asarray(rx, dtype=float)[known]
-        fp_dbm[k, c] = np.asarray(fp, dtype=float)[known]
+        ranges[k, c] = np.array(distances, dtype=float)[known]
+        rx_dbm[k, c] = np.array(rx, dtype=float)[known]
+        fp_dbm[k, c] = np.array(fp, dtype=float)[known]
         # The floor most of a report's answering anchors are on (ties: the first floor id).
         votes = np.zeros((nb, len(layout.floor_ids)), dtype=np.int64)
         np.add.at(votes, (k, layout.floor_of_column[c]), 1)
@@ -509,16 +528,18 @@ class MethodEngine:
         state.last_s = max(state.last_s, t_s)
         return state
 
-    def _pair(self, reports: Sequence[Report], times: np.ndarray, rows: _Rows) -> list[tuple[int, tuple]]:
+    def _pair(self, reports: Sequence[Report], times: np.ndarray, rows: _Rows, states: list) -> list:
         """Per tag, in report order: remember scans, supersede scans while UWB fixes, and pair
-        each UWB fix with the tag's scan of the last ``pair_window_s`` on its floor."""
+        each UWB fix with the tag's scan of the last ``pair_window_s`` on its floor. Fills
+        ``states`` with each report's tag state."""
         s = self.settings
         combine = self.spec.combine is not None
         paired: list[tuple[int, tuple]] = []
         ok = rows.ok.tolist()
-        for i, report in enumerate(reports):
-            t = times[i]
-            state = self._state(report.tag_id, t)
+        state_of = self._state
+        for i, (report, t) in enumerate(zip(reports, times.tolist())):
+            state = state_of(report.tag_id, t)
+            states.append(state)
             if type(report) is WifiScanReport:
                 if ok[i] and combine:
                     state.wifi = (rows.xy[i].copy(), rows.P[i].copy(), rows.floor[i], rows.z[i],
@@ -619,8 +640,11 @@ class MethodEngine:
         update = tracker.update_mixed(track_ids, times[row], is_range, z_m=z, R_m2=R, anchor_positions_m=anchors,
                                       ranges_m=distances, range_sigma_m=self.settings.range_sigma_m,
                                       tag_height_m=heights)
+        tags = self._tags
         for tag_track, i in zip(track_ids, row.tolist()):
-            self._tags[reports[i].tag_id].tracks.add(tag_track)
+            tracks = tags[reports[i].tag_id].tracks
+            if tag_track not in tracks:
+                tracks.add(tag_track)
         finite = np.isfinite(update.position_m).all(axis=1)
         tracked, gated, speed = rows.column("tracked", object), rows.column("gated", object), rows.column("speed_mps")
         # Fixes: the filter treats fix errors as white, but multipath and NLOS biases repeat
@@ -650,41 +674,43 @@ class MethodEngine:
 
     # Per-tag state and output -----------------------------------------------------------
 
-    def _finish(self, reports: Sequence[Report], times: np.ndarray, rows: _Rows, models: dict) -> LocateResult:
+    def _finish(self, reports: Sequence[Report], states: list, rows: _Rows, models: dict) -> LocateResult:
         result = LocateResult()
         computed_at = time.time()
         ok = np.flatnonzero(rows.ok)
         zone_of = np.full(len(reports), None, dtype=object)
-        keys = [(reports[i].site_id, rows.floor[i]) for i in ok.tolist()]
         groups: dict[tuple, list[int]] = {}
-        for i, key in zip(ok.tolist(), keys):
-            groups.setdefault(key, []).append(i)
+        floors = rows.floor.tolist()
+        for i in ok.tolist():
+            groups.setdefault((reports[i].site_id, floors[i]), []).append(i)
         for (site_id, floor_id), members in groups.items():
             floor = models[site_id].floors.get(floor_id)
             if floor is not None and floor.zone_ids:
                 zone_of[members] = floor.zones_of(rows.xy[members])
-        accuracy = np.sqrt(np.maximum(rows.P[:, 0, 0] + rows.P[:, 1, 1], 0.0))
+        trace = rows.P[:, 0, 0] + rows.P[:, 1, 1]
+        accuracy = np.where(np.isfinite(trace), np.sqrt(np.maximum(trace, 0.0)), np.nan)
         qualities = _qualities(rows, ok)
-        reason = rows.reason.tolist()
-        xy, z = rows.xy.tolist(), rows.z.tolist()
-        acc = accuracy.tolist()
-        for i in range(len(reports)):
-            if reason[i] is not None:
-                result.unfixed[reason[i]] = result.unfixed.get(reason[i], 0) + 1
-                result.reasons.append(reason[i])
-                continue
+        reasons = rows.reason.tolist()
+        result.reasons = reasons
+        unfixed = result.unfixed
+        for reason in reasons:
+            if reason is not None:
+                unfixed[reason] = unfixed.get(reason, 0) + 1
+        xs, ys, zs = rows.xy[:, 0].tolist(), rows.xy[:, 1].tolist(), rows.z.tolist()
+        acc = [None if a != a else a for a in accuracy.tolist()]
+        methods, used, nlos, zones = rows.method.tolist(), rows.used.tolist(), rows.nlos.tolist(), zone_of.tolist()
+        fixes, indices, events = result.fixes, result.report_indices, result.events
+        for i in ok.tolist():
             report = reports[i]
-            a = acc[i]
-            fix = Fix(
-                tag_id=report.tag_id, site_id=report.site_id, floor=rows.floor[i], x_m=xy[i][0], y_m=xy[i][1],
-                z_m=z[i], accuracy_m=a if a == a and a != float("inf") else None, method=rows.method[i],
-                anchors_used=list(rows.used[i] or ()), nlos_anchors=list(rows.nlos[i] or ()), zone_id=zone_of[i],
-                timestamp=report.timestamp_s, computed_at=computed_at, quality=qualities[i],
-            )
-            self._zone_events(self._state(report.tag_id, times[i]), fix, models[report.site_id], result.events)
-            result.fixes.append(fix)
-            result.report_indices.append(i)
-            result.reasons.append(None)
+            zone = zones[i]
+            fix = Fix(report.tag_id, report.site_id, floors[i], xs[i], ys[i], zs[i], acc[i], methods[i],
+                      list(used[i]) if used[i] else [], list(nlos[i]) if nlos[i] else [], zone,
+                      report.timestamp_s, computed_at, qualities[i])
+            state = states[i]
+            if zone != state.zone_id:
+                self._zone_events(state, fix, models[report.site_id], events)
+            fixes.append(fix)
+            indices.append(i)
         return result
 
     def _zone_events(self, state: _TagState, fix: Fix, model: SiteModel, events: list[ZoneEvent]) -> None:
@@ -721,26 +747,34 @@ class MethodEngine:
         self._drop(tag_id)
 
 
+_ABSENT = object()
+
+
 def _qualities(rows: _Rows, ok: np.ndarray) -> list[dict | None]:
     """Each fixed row's quality figures (CONTRACT §4's fields aside): its 2x2 horizontal
     covariance (m2) and, where the method gives them, GDOP, residual RMS, tracking flags."""
     out: list[dict | None] = [None] * rows.ok.size
-    cov = np.round(rows.P[ok], 8).tolist()
-    finite_cov = np.isfinite(rows.P[ok]).all(axis=(1, 2)).tolist()
-    columns = []
+    keys, columns = [], []
     for key, values in rows.quality.items():
-        column = values[ok].tolist()
         if values.dtype == object:
-            # selection_tau may be None (-inf, "always WiFi", is not JSON) where it was chosen
-            present = rows.selected[ok].tolist() if key == "selection_tau" else [v is not None for v in column]
+            column = values[ok].tolist()
+            if key == "selection_tau":  # None (-inf: "always WiFi") where chosen, absent elsewhere
+                column = [v if chosen else _ABSENT for v, chosen in zip(column, rows.selected[ok].tolist())]
+            else:
+                column = [_ABSENT if v is None else v for v in column]
         else:
-            present = np.isfinite(values[ok]).tolist()
-        columns.append((key, column, present))
-    for k, i in enumerate(ok.tolist()):
-        q = {key: column[k] for key, column, present in columns if present[k]}
-        if finite_cov[k]:
-            q["covariance_m2"] = cov[k]
-        out[i] = q
+            picked = values[ok]
+            column = np.where(np.isfinite(picked), picked, np.nan).tolist()
+            column = [_ABSENT if v != v else v for v in column]
+        keys.append(key)
+        columns.append(column)
+    P = rows.P[ok]
+    finite = np.isfinite(P).all(axis=(1, 2))
+    keys.append("covariance_m2")
+    cov = np.round(P, 8).tolist()
+    columns.append([c if f else _ABSENT for c, f in zip(cov, finite.tolist())])
+    for i, values in zip(ok.tolist(), zip(*columns)):
+        out[i] = {k: v for k, v in zip(keys, values) if v is not _ABSENT}
     return out
 
 

@@ -58,8 +58,9 @@ def comparable(fix):
 
 
 def same_quality(a, b) -> bool:
-    """Quality figures equal to the last bits (FAUL's virtual distances come from a BLAS
-    product whose blocking follows the batch's size: they may differ by 1e-16 relative)."""
+    """Quality figures equal to 6 significant digits: FAUL's virtual distances come from a
+    BLAS product whose blocking follows the batch's size, so they differ in the last bits
+    (1e-16 relative), which the tracker and fusion carry on to ~1e-9."""
     if (a is None) != (b is None):
         return False
     if a is None:
@@ -67,7 +68,7 @@ def same_quality(a, b) -> bool:
     def close(v, w):
         if v is None or isinstance(v, (bool, str)):
             return v == w
-        return np.allclose(np.asarray(v, dtype=float), np.asarray(w, dtype=float), rtol=1e-9, atol=1e-12)
+        return np.allclose(np.asarray(v, dtype=float), np.asarray(w, dtype=float), rtol=1e-6, atol=1e-12)
 
     return a.quality.keys() == b.quality.keys() and all(close(v, b.quality[k]) for k, v in a.quality.items())
 

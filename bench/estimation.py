@@ -5,8 +5,11 @@
 solver:   10,000 simulated 8-anchor LOS reports (sigma 3.5 cm): the batched
           ``solve_ranges`` against ``scipy.optimize.least_squares(method="lm")`` with the
           analytic Jacobian, called per report from the same LLSE starting points (given to
-          scipy for free; Locus's time includes its own LLSE). Median of 3 repeats for
-          scipy (~2 s each) and of 11 for Locus (~20 ms each, where load noise is larger).
+          scipy for free; Locus's time includes its own LLSE), and against one stacked
+          ``least_squares(method="trf", jac_sparsity=...)`` call over all reports (2n
+          unknowns, 8n residuals, the block-diagonal sparsity; finite differences grouped by
+          it, LSMR steps). Median of 3 repeats for scipy (~2 s each) and of 11 for Locus
+          (~20 ms each, where load noise is larger).
 wifi_knn: ``WifiKnn`` against scikit-learn ``KNeighborsRegressor(weights="distance")`` on
           UJIIndoorLoc (19,937 training, 1,111 validation scans), batched and one query at
           a time, and whether the predictions agree ("identical": equal to rounding on the
@@ -18,6 +21,10 @@ wifi_knn: ``WifiKnn`` against scikit-learn ``KNeighborsRegressor(weights="distan
           (median of 7) so load on a shared machine falls on both. "uji_selected": the settings
           ``select_wifi_knn`` picks by grouped CV on the training scans (groups = RP ids,
           scans that heard nothing dropped as the adapter does), scored on validation.
+          Stronger peers beside the dense one: scikit-learn on CSR input (the features
+          shifted so "not heard" is 0, which leaves Euclidean distances unchanged: most of a
+          scan's 520 APs are zeros) and faiss-cpu's exact ``IndexFlatL2`` (float32, then the
+          same 1/d vote; ``pip install faiss-cpu``, skipped where absent).
 
 Timings are ratios against the peer measured here; nothing asserts on them.
 """
@@ -90,6 +97,28 @@ def _scipy_per_report(anchors, ranges, start, tag_height_m=1.0):
     return out
 
 
+def _scipy_stacked(anchors, ranges, start, tag_height_m=1.0):
+    """All reports in one ``least_squares(method="trf", jac_sparsity=...)`` call."""
+    from scipy import sparse
+    from scipy.optimize import least_squares
+
+    n, m = ranges.shape
+    dz2 = (tag_height_m - anchors[:, 2]) ** 2
+
+    def fun(x):
+        xy = x.reshape(n, 2)
+        dx = xy[:, None, 0] - anchors[None, :, 0]
+        dy = xy[:, None, 1] - anchors[None, :, 1]
+        return (np.sqrt(dx**2 + dy**2 + dz2) - ranges).ravel()
+
+    rows = np.repeat(np.arange(n * m), 2)
+    cols = np.repeat(np.arange(n), 2 * m) * 2 + np.tile([0, 1], n * m)
+    sparsity = sparse.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n * m, 2 * n))
+    out = least_squares(fun, start[:, :2].ravel(), jac_sparsity=sparsity, method="trf", tr_solver="lsmr",
+                        x_scale="jac")
+    return out.x.reshape(n, 2)
+
+
 def bench_solver(n_reports: int = 10_000) -> dict:
     anchors, ranges, truth = simulate_reports(n_reports)
     start, _ = llse(anchors, ranges, tag_height_m=1.0)
@@ -97,9 +126,15 @@ def bench_solver(n_reports: int = 10_000) -> dict:
         lambda: solve_ranges(anchors, ranges, dimension="2d"), SOLVER_LOCUS_REPEATS
     )
     t_scipy, xy = _median_time(lambda: _scipy_per_report(anchors, ranges, start))
+    t_stacked, xy_stacked = _median_time(lambda: _scipy_stacked(anchors, ranges, start))
     err_locus = np.linalg.norm(sol.position_m[:, :2] - truth[:, :2], axis=1)
     err_scipy = np.linalg.norm(xy - truth[:, :2], axis=1)
+    err_stacked = np.linalg.norm(xy_stacked - truth[:, :2], axis=1)
     return {
+        "stacked_trf_fixes_per_s": n_reports / t_stacked,
+        "speedup_vs_stacked_trf": t_stacked / t_locus,
+        "stacked_trf_rmse_m": float(np.sqrt(np.mean(err_stacked**2))),
+        "stacked_trf_max_position_difference_m": float(np.max(np.abs(sol.position_m[:, :2] - xy_stacked))),
         "n_reports": n_reports,
         "locus_fixes_per_s": n_reports / t_locus,
         "scipy_fixes_per_s": n_reports / t_scipy,
@@ -224,6 +259,8 @@ def bench_wifi_knn(*, n_single: int = 100, n_neighbors: int = 3) -> dict:
     # UJIIndoorLoc coordinates are ~4.9e6 m (one ulp ~ 1e-9 m): compare to rounding.
     same = np.allclose(est.position_m[one_floor], pred_sk[one_floor], rtol=1e-14, atol=0)
 
+    peers = _wifi_peers(knn, X_train, X_test, test["rss_dbm"], train["positions_m"], est, one_floor, n_neighbors)
+
     queries = test["rss_dbm"][:n_single]
     t_locus_1, _ = _median_time(lambda: [knn.predict(q[None, :]) for q in queries])
     t_sk_1, _ = _median_time(lambda: [sk.predict(knn.transform(q[None, :])) for q in queries])
@@ -245,9 +282,54 @@ def bench_wifi_knn(*, n_single: int = 100, n_neighbors: int = 3) -> dict:
         "identical": bool(diff.size and same),
         "identical_to_rounding": bool(diff.size and same),
         "locus_mean_error_m": float(np.nanmean(err)),
+        "peers": peers,
         "locus_floor_hit_rate": float(np.mean(est.floor == test["floors"])),
         "uji_selected": bench_uji_selected(),
     }
+
+
+def _wifi_peers(knn, X_train, X_test, rss_test, positions_m, est, one_floor, k: int) -> dict:
+    """scikit-learn on CSR input and faiss's exact index against ``WifiKnn``, timed
+    alternately with it (median of 7), predictions compared on the one-floor queries."""
+    from scipy import sparse
+    from sklearn.neighbors import KNeighborsRegressor
+
+    base = knn._base()
+    S_train = sparse.csr_matrix(X_train - base)  # "not heard" -> 0: a few % of entries stay
+    S_test = sparse.csr_matrix(X_test - base)
+    csr = KNeighborsRegressor(n_neighbors=k, weights="distance", algorithm="brute").fit(S_train, positions_m)
+    fns = [lambda: knn.predict(rss_test), lambda: csr.predict(S_test)]
+    peers: dict = {"density": float(S_train.nnz / np.prod(S_train.shape))}
+    try:
+        import faiss  # noqa: PLC0415 - optional peer
+    except ImportError:
+        faiss = None
+        peers["faiss"] = {"skipped": "faiss-cpu not installed (pip install faiss-cpu)"}
+    if faiss is not None:
+        index = faiss.IndexFlatL2(X_train.shape[1])
+        index.add(np.ascontiguousarray(X_train, dtype=np.float32))
+        Q = np.ascontiguousarray(X_test, dtype=np.float32)
+
+        def faiss_predict():
+            d2, idx = index.search(Q, k)
+            w = 1.0 / np.maximum(np.sqrt(np.maximum(d2, 0.0)), 1e-12)
+            return (w[:, :, None] * positions_m[idx]).sum(axis=1) / w.sum(axis=1)[:, None]
+
+        fns.append(faiss_predict)
+    timed = _median_times_alternating(fns, WIFI_BATCHED_REPEATS)
+    t_locus = timed[0][0]
+    pred_csr = timed[1][1]
+    peers["sklearn_csr"] = {"batched_s": timed[1][0], "locus_speedup": timed[1][0] / t_locus,
+                            "max_position_difference_m": float(np.abs(est.position_m[one_floor]
+                                                                      - pred_csr[one_floor]).max())}
+    if faiss is not None:
+        pred = timed[2][1]
+        peers["faiss_flat_l2"] = {"batched_s": timed[2][0], "locus_speedup": timed[2][0] / t_locus,
+                                  "version": faiss.__version__,
+                                  "max_position_difference_m": float(np.abs(est.position_m[one_floor]
+                                                                            - pred[one_floor]).max())}
+    peers["locus_batched_s"] = t_locus
+    return peers
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -224,6 +224,42 @@ def cmd_model_train_nlos(args: argparse.Namespace) -> int:
     return train_main(argv)
 
 
+def cmd_model_status(args: argparse.Namespace) -> int:
+    """A site's survey models as the server reports them (GET /api/v1/sites/{id}/models);
+    with --wait, until they are no longer training."""
+    import httpx
+
+    url = f"{args.url.rstrip('/')}/api/v1/sites/{args.site_id}/models"
+    deadline = time.monotonic() + (args.wait or 0.0)
+    while True:
+        try:
+            r = httpx.get(url, timeout=10)
+        except httpx.HTTPError as exc:
+            print(f"locus model status: {exc}", file=sys.stderr)
+            return 2
+        if r.status_code != 200:
+            print(f"locus model status: {r.json().get('detail', r.text)}", file=sys.stderr)
+            return 2
+        status = r.json()
+        if status["status"] != "training" or time.monotonic() >= deadline:
+            break
+        time.sleep(0.2)
+    if args.json:
+        print(json.dumps(status))
+    else:
+        lines = status["survey_lines"]
+        rows = [("site", status["site_id"]), ("status", status["status"]),
+                ("site version", f"{status['site_version']} (models trained on {status['serving_version']})"),
+                ("fitted at", status["fitted_at"] or "-"),
+                ("survey lines", f"{lines['wifi']} wifi, {lines['uwb']} uwb"),
+                ("methods", ", ".join(status["methods"]) or "-")]
+        if status["reason"]:
+            rows.append(("reason", status["reason"]))
+        width = max(len(k) for k, _ in rows)
+        print("\n".join(f"{k:<{width}}  {v}" for k, v in rows))
+    return 1 if status["status"] == "failed" else 0
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     from app.evaluation.cli import run_eval
 
@@ -315,6 +351,12 @@ def build_parser() -> argparse.ArgumentParser:
                       "app/estimation/data/nlos_diagnostics.json)")
     nlos.add_argument("--no-svm", action="store_true", help="skip the RBF-SVM comparison")
     nlos.set_defaults(func=cmd_model_train_nlos)
+    status = model.add_parser("status", help="a site's survey models on a server: training, ready or failed")
+    status.add_argument("site_id")
+    status.add_argument("--url", default="http://127.0.0.1:8000", help="the server (default: %(default)s)")
+    status.add_argument("--wait", type=float, default=None, metavar="S", help="wait up to S seconds while training")
+    status.add_argument("--json", action="store_true")
+    status.set_defaults(func=cmd_model_status)
 
     ds = sub.add_parser("dataset", help="real data sets").add_subparsers(dest="action", required=True)
     conv = ds.add_parser("convert", help="write deployment.json, train.jsonl and test.jsonl")

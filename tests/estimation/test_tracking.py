@@ -404,3 +404,35 @@ def test_tracking_module_stays_pure():
         "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, check=True)
+
+
+def test_a_mixed_stream_equals_its_inputs_one_at_a_time_in_time_order():
+    """Fixes and single ranges of several tracks in one call are applied per track in time
+    order, whatever their kind: a fix at t=1 before a range at t=2 is not out of order."""
+    anchors = np.array([[0.0, 0.0, 2.0], [10.0, 0.0, 2.0], [10.0, 8.0, 2.0], [0.0, 8.0, 2.0]])
+    rng = np.random.default_rng(3)
+    ids, t, is_range, z, anchor, d = [], [], [], [], [], []
+    for k in range(60):
+        track = f"t{k % 3}"
+        time_s = 1.0 + 0.1 * k
+        truth = np.array([2.0 + 0.05 * k, 3.0 + 0.02 * k])
+        ranged = k % 4 == 3
+        a = anchors[k % 4]
+        ids.append(track)
+        t.append(time_s)
+        is_range.append(ranged)
+        z.append(truth + rng.normal(0, 0.05, 2))
+        anchor.append(a)
+        d.append(float(np.linalg.norm(np.r_[truth, 1.0] - a)))
+    R = np.broadcast_to(0.01 * np.eye(2), (60, 2, 2))
+    mixed = PositionTracker().update_mixed(ids, t, is_range, z_m=np.array(z), R_m2=R, anchor_positions_m=np.array(anchor),
+                                           ranges_m=np.array(d), range_sigma_m=0.05, tag_height_m=1.0)
+    single = PositionTracker()
+    for i in range(60):
+        if is_range[i]:
+            out = single.update_range([ids[i]], [t[i]], anchor[i][None], [d[i]], 0.05, tag_height_m=1.0)
+        else:
+            out = single.update([ids[i]], [t[i]], z[i][None], R[i][None])
+        np.testing.assert_allclose(mixed.position_m[i], out.position_m[0], rtol=0, atol=1e-12)
+        assert mixed.accepted[i] == out.accepted[0]
+    assert mixed.accepted.all()  # nothing was taken as out of order

@@ -142,3 +142,23 @@ def test_a_tag_that_comes_back_after_its_idle_time_starts_afresh():
 
 def test_unknown_status_names_reach_the_reasons():
     assert SolveStatus.NOT_FITTED.name.lower() == "not_fitted"
+
+
+def test_the_model_status_is_served_and_shown_by_locus(live_server, client, site_id, capsys):
+    from app.cli import main
+
+    doc = square_room_deployment(site_id)
+    assert client.put(f"/api/v1/sites/{site_id}/deployment", json=doc).status_code == 200
+    lines = [{"kind": "wifi_fingerprint", "floor": "f0", "x_m": float(x), "y_m": float(y),
+              "rss": {ap["bssid"]: -40.0 - 3.0 * abs(ap["x_m"] - x) - 3.0 * abs(ap["y_m"] - y)
+                      for ap in doc["wifi_aps"]}} for x in range(1, 10) for y in range(1, 10)]
+    body = "\n".join(__import__("json").dumps(line) for line in lines)
+    assert client.post(f"/api/v1/sites/{site_id}/fingerprints", content=body,
+                       headers={"content-type": "application/x-ndjson"}).status_code == 200
+    assert main(["model", "status", site_id, "--url", live_server.base_url, "--wait", "60", "--json"]) == 0
+    status = __import__("json").loads(capsys.readouterr().out)
+    assert status["status"] == "ready" and status["survey_lines"] == {"wifi": 81, "uwb": 0}
+    assert status["serving_version"] == status["site_version"] and "auto" in status["methods"]
+    assert main(["model", "status", site_id, "--url", live_server.base_url]) == 0
+    assert "81 wifi, 0 uwb" in capsys.readouterr().out
+    assert client.get("/api/v1/sites/no-such-site/models").status_code == 404

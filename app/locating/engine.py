@@ -215,23 +215,36 @@ class _Rows:
             self.column(key, object if values.dtype == object else float)[good] = values[ok]
 
 
+_ID_TUPLES: dict[tuple, dict[int, tuple]] = {}
+
+
 def _ids_of(mask: np.ndarray, ids: tuple) -> np.ndarray:
-    """(n,) object: each row's column ids as a tuple (rows sharing a mask share the tuple)."""
+    """(n,) object: each row's column ids as a tuple (rows sharing a mask share the tuple,
+    remembered per anchor set across batches)."""
     out = np.full(mask.shape[0], None, dtype=object)
-    if not ids:
+    if not ids or not mask.size:
         return out
-    if mask.shape[1] <= 62:
-        codes = mask.astype(np.int64) @ (np.int64(1) << np.arange(mask.shape[1], dtype=np.int64))
-        cache: dict[int, tuple] = {}
-        for i, code in enumerate(codes.tolist()):
-            found = cache.get(code)
-            if found is None:
-                found = cache[code] = tuple(ids[j] for j in np.flatnonzero(mask[i]).tolist())
-            out[i] = found
+    if mask.shape[1] > 62:
+        for i, row in enumerate(mask):
+            out[i] = tuple(ids[j] for j in np.flatnonzero(row).tolist())
         return out
-    for i, row in enumerate(mask):
-        out[i] = tuple(ids[j] for j in np.flatnonzero(row).tolist())
-    return out
+    cache = _ID_TUPLES.get(ids)
+    if cache is None:
+        if len(_ID_TUPLES) > 1024:
+            _ID_TUPLES.clear()
+        cache = _ID_TUPLES[ids] = {}
+    codes = mask.astype(np.int64) @ (np.int64(1) << np.arange(mask.shape[1], dtype=np.int64))
+    unique, inverse = np.unique(codes, return_inverse=True)
+    found = []
+    for code in unique.tolist():
+        names = cache.get(code)
+        if names is None:
+            names = cache[code] = tuple(ids[j] for j in range(len(ids)) if code >> j & 1)
+        found.append(names)
+    table = np.empty(len(found), dtype=object)
+    for k, names in enumerate(found):
+        table[k] = names
+    return table[inverse.reshape(-1)]
 
 
 @dataclass
@@ -431,8 +444,7 @@ class MethodEngine:
         floor_of = np.where(votes.max(axis=1) > 0, np.argmax(votes[:, layout.vote_order], axis=1), -1)
         floor_of = np.where(floor_of >= 0, layout.vote_order[np.maximum(floor_of, 0)], -1)
         rows.fail(index[floor_of < 0], "no_anchor_on_floor")
-        heights = np.fromiter((model.tag_heights_m.get(r.tag_id, self.settings.default_tag_height_m) for r in batch),
-                              dtype=float, count=nb)
+        heights = self._heights(model, batch)
         svm = model.trained.window_svm if model.trained is not None else None
         use_windows = self.settings.nlos_classifier == "window_svm" and svm is not None
         for f, floor_id in enumerate(layout.floor_ids):
@@ -448,6 +460,14 @@ class MethodEngine:
             inputs = RangeBatch(r_f, rx_dbm[local][:, cols], fp_dbm[local][:, cols], heights[local], p_window)
             est = self._chain(model, floor_id, inputs, raw_ranges=ranges[local][:, cols])
             rows.put(index[local], est, floor=floor_id, column_ids=floor.anchor_ids, heights=heights[local])
+
+    def _heights(self, model: SiteModel, batch: list) -> np.ndarray:
+        """(n,) each report's tag height: the deployment's, else LOCUS_DEFAULT_TAG_HEIGHT_M."""
+        default = self.settings.default_tag_height_m
+        if not model.tag_heights_m:
+            return np.full(len(batch), default)
+        get = model.tag_heights_m.get
+        return np.fromiter((get(r.tag_id, default) for r in batch), dtype=float, count=len(batch))
 
     def _chain(self, model: SiteModel, floor_id: str, inputs: RangeBatch, *, raw_ranges: np.ndarray) -> Estimate:
         """The method's ranging estimators in turn, each on the rows the previous could not fix.
@@ -513,8 +533,7 @@ class MethodEngine:
             column = np.fromiter((model.ap_columns.get(b, -1) for b in bssids), dtype=np.int64, count=len(flat))
             known = column >= 0
             rss[np.asarray(ks)[known], column[known]] = np.asarray(values, dtype=float)[known]
-        heights = np.fromiter((model.tag_heights_m.get(r.tag_id, self.settings.default_tag_height_m) for r in batch),
-                              dtype=float, count=len(batch))
+        heights = self._heights(model, batch)
         rows.put(index, estimator.predict(ScanBatch(rss)), floor=None, column_ids=(), heights=heights)
 
     # The ladder: which estimate stands for each report ---------------------------------

@@ -142,7 +142,9 @@ def test_locus_eval_and_a_live_server_give_the_same_fixes(live_server, client, s
     doc["tags"] = []
     train = [{**line, "site_id": site_id} for line in
              scenarios.survey_lines(doc, density_per_m2=2.0, rng=np.random.default_rng(1))]
-    lines = [{**line, "site_id": site_id} for line in walk(doc, duration_s=30.0, n_tags=3, seed=5, prefix=site_id)]
+    # Gateway sequence numbers are deduplicated server-wide: this site's gateway is its own.
+    lines = [{**line, "site_id": site_id, **({"gateway_id": site_id} if "gateway_id" in line else {})}
+             for line in walk(doc, duration_s=30.0, n_tags=3, seed=5, prefix=site_id)]
     assert client.put(f"/api/v1/sites/{site_id}/deployment", json=doc).status_code == 200
     body = "\n".join(__import__("json").dumps(line) for line in train)
     r = client.post(f"/api/v1/sites/{site_id}/fingerprints", content=body,

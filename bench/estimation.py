@@ -329,6 +329,17 @@ def _wifi_peers(knn, X_train, X_test, rss_test, positions_m, est, one_floor, k: 
                                   "max_position_difference_m": float(np.abs(est.position_m[one_floor]
                                                                             - pred[one_floor]).max())}
     peers["locus_batched_s"] = t_locus
+    # One query per call, the first 100 validation scans (Locus's own single figure is above).
+    t_csr_1, _ = _median_time(lambda: [csr.predict(S_test[i]) for i in range(100)])
+    peers["sklearn_csr"]["single_ms"] = 1e3 * t_csr_1 / 100
+    if faiss is not None:
+        def faiss_one(i):
+            d2, idx = index.search(Q[i:i + 1], k)
+            w = 1.0 / np.maximum(np.sqrt(np.maximum(d2, 0.0)), 1e-12)
+            return (w[:, :, None] * positions_m[idx]).sum(axis=1) / w.sum(axis=1)[:, None]
+
+        t_faiss_1, _ = _median_time(lambda: [faiss_one(i) for i in range(100)])
+        peers["faiss_flat_l2"]["single_ms"] = 1e3 * t_faiss_1 / 100
     return peers
 
 

@@ -2,7 +2,13 @@
 
 Pure numpy / scipy / scikit-learn and batch first: every function takes arrays of many
 reports and returns arrays. No web, ORM, clock, environment or logging code here.
+
+Every locating method is an estimator with one contract (:mod:`app.estimation.contract`:
+``fit(Survey)``, ``predict(RangeBatch | ScanBatch) -> Estimate``), registered by name in
+:mod:`app.estimation.methods`.
 """
+
+from app.estimation.contract import Estimate, RangeBatch, ScanBatch, Survey
 
 from app.estimation.nlos import (
     DEFAULT_POWER_THRESHOLD_DB,
@@ -23,6 +29,10 @@ from app.estimation.wifi import WifiEstimate, WifiKnn
 
 __all__ = [
     "DEFAULT_POWER_THRESHOLD_DB",
+    "Estimate",
+    "RangeBatch",
+    "ScanBatch",
+    "Survey",
     "RangeSolution",
     "SolveStatus",
     "UwbFix",

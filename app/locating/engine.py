@@ -350,6 +350,7 @@ class MethodEngine:
         # Survey-free estimators per (site, version, floor, name): cheap, built on first use.
         self._plain: dict[tuple, object] = {}
         self._newest_s = -np.inf
+        self._trained: dict[str, object] = {}  # the batch's snapshot of each site's models
 
     def state_counts(self) -> dict[str, int]:
         return {"tags": len(self._tags),
@@ -377,6 +378,8 @@ class MethodEngine:
                 rows.fail(index, "unknown_site")
                 continue
             models[site_id] = model
+            # One read per batch: training swaps a site's models in whole, never mid-batch.
+            self._trained[site_id] = model.trained
             is_uwb = np.fromiter((type(reports[i]) is UwbReport for i in indices), dtype=bool, count=len(indices))
             uwb_rows[site_id] = index[is_uwb]
             self._ranging(model, reports, index[is_uwb], rows)
@@ -399,7 +402,7 @@ class MethodEngine:
 
     def _estimator(self, model: SiteModel, name: str, floor_id: str | None):
         if ESTIMATORS[name].requires_survey:
-            trained = model.trained
+            trained = self._trained[model.site_id]
             return None if trained is None else trained.estimators.get((name, floor_id))
         key = (model.site_id, model.version, floor_id, name)
         estimator = self._plain.get(key)
@@ -445,7 +448,8 @@ class MethodEngine:
         floor_of = np.where(floor_of >= 0, layout.vote_order[np.maximum(floor_of, 0)], -1)
         rows.fail(index[floor_of < 0], "no_anchor_on_floor")
         heights = self._heights(model, batch)
-        svm = model.trained.window_svm if model.trained is not None else None
+        trained = self._trained[model.site_id]
+        svm = trained.window_svm if trained is not None else None
         use_windows = self.settings.nlos_classifier == "window_svm" and svm is not None
         for f, floor_id in enumerate(layout.floor_ids):
             local = np.flatnonzero(floor_of == f)
@@ -614,7 +618,7 @@ class MethodEngine:
     def _tau(self, model: SiteModel) -> float:
         if self.settings.selection_tau is not None:
             return float(self.settings.selection_tau)
-        trained = model.trained
+        trained = self._trained.get(model.site_id)
         chosen = None if trained is None else trained.selection_tau
         from app.locating.training import DEFAULT_SELECTION_TAU
 

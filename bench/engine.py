@@ -9,7 +9,8 @@ ladder through the Kalman tracker; the site has no survey, so the LOS screen fix
 reports already in arrays: ``ScreenedUwb.predict`` (``locate_uwb``: the power screen and
 one batched ``solve_ranges``). The ratio engine / solver is what the engine's own work
 (reports to arrays, floors, per-tag state, tracking, zones, fixes) leaves of the core's
-speed. Each figure is the median of ``--repeats`` runs; nothing asserts on them.
+speed. Steady state: each run's engine has located the tags' previous 10,000 reports first.
+Each figure is the median of ``--repeats`` runs; nothing asserts on them.
 """
 
 from __future__ import annotations
@@ -68,20 +69,26 @@ def simulate(n_reports: int, *, n_tags: int = 1000, sigma_m: float = 0.035, seed
 
 
 def bench(method: str, n_reports: int, repeats: int) -> dict:
+    """Steady state, as a long-running server sees it: each run's engine first locates the
+    tags' previous ``n_reports`` (their states and tracks exist), then the timed ones."""
     model = SiteModel.from_deployment(deployment())
-    reports, arrays = simulate(n_reports)
+    reports, arrays = simulate(2 * n_reports)
+    warm, timed = reports[:n_reports], reports[n_reports:]
+    timed_arrays = arrays.take(slice(n_reports, None))
     settings = EngineSettings(method=method)
     solver = build("uwb", settings.estimator_settings()).fit(model.floor_survey(model.floors["f0"], [],
                                                                                  tag_height_m=1.0))
     engine_s, solver_s, fixes = [], [], 0
     for _ in range(repeats):
-        engine = Engine(lambda site_id: model, settings)  # fresh per-tag state each run
+        engine = Engine(lambda site_id: model, settings)
+        for s in range(0, n_reports, BATCH):
+            engine.locate(warm[s:s + BATCH])
         t0 = time.perf_counter()
-        fixes = sum(len(engine.locate(reports[s:s + BATCH]).fixes) for s in range(0, n_reports, BATCH))
+        fixes = sum(len(engine.locate(timed[s:s + BATCH]).fixes) for s in range(0, n_reports, BATCH))
         engine_s.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         for s in range(0, n_reports, BATCH):
-            solver.predict(arrays.take(slice(s, s + BATCH)))
+            solver.predict(timed_arrays.take(slice(s, s + BATCH)))
         solver_s.append(time.perf_counter() - t0)
     engine_rate = n_reports / float(np.median(engine_s))
     solver_rate = n_reports / float(np.median(solver_s))

@@ -53,7 +53,8 @@ EXCLUDED_UWB = "method_excludes_uwb"
 EXCLUDED_WIFI = "method_excludes_wifi"
 SUPERSEDED = "uwb_preferred"
 NOT_SCORED = frozenset({EXCLUDED_UWB, EXCLUDED_WIFI, SUPERSEDED})
-_READING = attrgetter("anchor_id", "distance_m", "rx_power_dbm", "fp_power_dbm")
+_ANCHOR_ID, _DISTANCE = attrgetter("anchor_id"), attrgetter("distance_m")
+_RX, _FP = attrgetter("rx_power_dbm"), attrgetter("fp_power_dbm")
 REASONS = {SolveStatus.NO_SIGNAL: "no_ap_in_common", SolveStatus.NOT_FITTED: "no_survey_model"}
 
 
@@ -392,7 +393,7 @@ class MethodEngine:
             self._select(paired, rows, models, reports)
         if self.spec.tracking:
             for site_id, model in models.items():
-                self._track(model, reports, times, np.asarray(by_site[site_id]), uwb_rows[site_id], rows)
+                self._track(model, reports, times, np.asarray(by_site[site_id]), uwb_rows[site_id], rows, states)
         result = self._finish(reports, states, rows, models)
         self._newest_s = max(self._newest_s, float(times.max()))
         self._evict()
@@ -428,9 +429,9 @@ class MethodEngine:
         if not readings:
             rows.fail(index, "no_anchor_on_floor")
             return
-        lookup = layout.column.get
-        anchor_ids, distances, rx, fp = zip(*map(_READING, readings))
-        column = np.fromiter(map(lookup, anchor_ids, repeat(-1)), dtype=np.int64, count=len(readings))
+        count = len(readings)
+        column = np.fromiter(map(layout.column.get, map(_ANCHOR_ID, readings), repeat(-1)), dtype=np.int64,
+                             count=count)
         known = column >= 0
         k = np.repeat(np.arange(nb), [len(report.ranges) for report in batch])[known]
         c = column[known]
@@ -438,14 +439,17 @@ class MethodEngine:
         ranges = np.full((nb, width), np.nan)
         rx_dbm = np.full((nb, width), np.nan)
         fp_dbm = np.full((nb, width), np.nan)
-        ranges[k, c] = np.array(distances, dtype=float)[known]
-        rx_dbm[k, c] = np.array(rx, dtype=float)[known]
-        fp_dbm[k, c] = np.array(fp, dtype=float)[known]
+        ranges[k, c] = np.fromiter(map(_DISTANCE, readings), dtype=float, count=count)[known]
+        rx_dbm[k, c] = np.array(list(map(_RX, readings)), dtype=float)[known]  # None -> NaN
+        fp_dbm[k, c] = np.array(list(map(_FP, readings)), dtype=float)[known]
         # The floor most of a report's answering anchors are on (ties: the first floor id).
-        votes = np.zeros((nb, len(layout.floor_ids)), dtype=np.int64)
-        np.add.at(votes, (k, layout.floor_of_column[c]), 1)
-        floor_of = np.where(votes.max(axis=1) > 0, np.argmax(votes[:, layout.vote_order], axis=1), -1)
-        floor_of = np.where(floor_of >= 0, layout.vote_order[np.maximum(floor_of, 0)], -1)
+        n_floors = len(layout.floor_ids)
+        if n_floors == 1:
+            floor_of = np.where(np.bincount(k, minlength=nb) > 0, 0, -1)
+        else:
+            votes = np.bincount(k * n_floors + layout.floor_of_column[c], minlength=nb * n_floors).reshape(nb, n_floors)
+            floor_of = np.where(votes.max(axis=1) > 0, np.argmax(votes[:, layout.vote_order], axis=1), -1)
+            floor_of = np.where(floor_of >= 0, layout.vote_order[np.maximum(floor_of, 0)], -1)
         rows.fail(index[floor_of < 0], "no_anchor_on_floor")
         heights = self._heights(model, batch)
         trained = self._trained[model.site_id]
@@ -479,13 +483,16 @@ class MethodEngine:
         est = None
         for name in self.spec.uwb:
             estimator = self._estimator(model, name, floor_id)
+            if estimator is None:  # a survey method the site's survey has not fitted (yet)
+                continue
             todo = np.arange(inputs.n) if est is None else np.flatnonzero(~est.ok)
             if not todo.size:
                 break
             given = inputs if not ESTIMATORS[name].requires_survey else replace(inputs, ranges_m=raw_ranges)
-            sub = (Estimate.failed(todo.size, inputs.ranges_m.shape[1], SolveStatus.NOT_FITTED, label=name)
-                   if estimator is None else estimator.predict(given.take(todo) if est is not None else given))
+            sub = estimator.predict(given.take(todo) if est is not None else given)
             est = sub if est is None else est.where(todo, sub)
+        if est is None:
+            est = Estimate.failed(inputs.n, inputs.ranges_m.shape[1], SolveStatus.NOT_FITTED, label=self.spec.uwb[-1])
         return est
 
     def _windows(self, svm, model: SiteModel, floor: FloorModel, reports: list[UwbReport], ranges_m: np.ndarray,
@@ -627,7 +634,7 @@ class MethodEngine:
     # Tracking ---------------------------------------------------------------------------
 
     def _track(self, model: SiteModel, reports, times: np.ndarray, index: np.ndarray, uwb: np.ndarray,
-               rows: _Rows) -> None:
+               rows: _Rows, states: list) -> None:
         """One time-ordered stream per site: every fix with a covariance, and every range of a
         UWB report too short for a fix (range-only EKF), in report order."""
         fixes = index[rows.ok[index] & np.isfinite(rows.P[index]).all(axis=(1, 2))]
@@ -637,12 +644,16 @@ class MethodEngine:
         if not fixes.size and not ranges:
             return
         n_fix, n_range = fixes.size, len(ranges)
-        row = np.concatenate([fixes, np.array([i for i, _, _ in ranges], dtype=np.int64)])
-        order = np.lexsort((np.arange(row.size), row))  # report order (= time order), fixes first
-        row = row[order]
-        is_range = (np.arange(n_fix + n_range) >= n_fix)[order]
-        floors = [rows.floor[i] for i in fixes.tolist()] + [where[0] for _, _, where in ranges]
-        floors = [floors[j] for j in order.tolist()]
+        if n_range:
+            row = np.concatenate([fixes, np.array([i for i, _, _ in ranges], dtype=np.int64)])
+            order = np.lexsort((np.arange(row.size), row))  # report order (= time order)
+            row = row[order]
+            is_range = (np.arange(n_fix + n_range) >= n_fix)[order]
+            floors = rows.floor[fixes].tolist() + [where[0] for _, _, where in ranges]
+            floors = [floors[j] for j in order.tolist()]
+        else:  # fixes only: already in report order
+            order, row, is_range = np.arange(n_fix), fixes, np.zeros(n_fix, dtype=bool)
+            floors = rows.floor[fixes].tolist()
         track_ids = [f"{reports[i].tag_id}@{floor}" for i, floor in zip(row.tolist(), floors)]
         z = np.zeros((row.size, 2))
         R = np.broadcast_to(np.eye(2), (row.size, 2, 2)).copy()
@@ -651,7 +662,7 @@ class MethodEngine:
         anchors = np.zeros((row.size, 3))
         distances = np.zeros(row.size)
         heights = np.full(row.size, self.settings.default_tag_height_m)
-        range_items = [ranges[j - n_fix] for j in order.tolist() if j >= n_fix]
+        range_items = [ranges[j - n_fix] for j in order.tolist() if j >= n_fix] if n_range else []
         if range_items:
             anchors[is_range] = [model.floors[w[0]].anchor_positions_m[w[1]] for _, _, w in range_items]
             distances[is_range] = [r.distance_m for _, r, _ in range_items]
@@ -663,9 +674,8 @@ class MethodEngine:
         update = tracker.update_mixed(track_ids, times[row], is_range, z_m=z, R_m2=R, anchor_positions_m=anchors,
                                       ranges_m=distances, range_sigma_m=self.settings.range_sigma_m,
                                       tag_height_m=heights)
-        tags = self._tags
         for tag_track, i in zip(track_ids, row.tolist()):
-            tracks = tags[reports[i].tag_id].tracks
+            tracks = states[i].tracks
             if tag_track not in tracks:
                 tracks.add(tag_track)
         finite = np.isfinite(update.position_m).all(axis=1)
@@ -702,14 +712,19 @@ class MethodEngine:
         computed_at = time.time()
         ok = np.flatnonzero(rows.ok)
         zone_of = np.full(len(reports), None, dtype=object)
-        groups: dict[tuple, list[int]] = {}
         floors = rows.floor.tolist()
-        for i in ok.tolist():
-            groups.setdefault((reports[i].site_id, floors[i]), []).append(i)
-        for (site_id, floor_id), members in groups.items():
-            floor = models[site_id].floors.get(floor_id)
-            if floor is not None and floor.zone_ids:
-                zone_of[members] = floor.zones_of(rows.xy[members])
+        picked = ok.tolist()
+        fixed = [reports[i] for i in picked]
+        site_ids = [r.site_id for r in fixed]
+        # Zones of the whole batch, one polygon test per zone and (site, floor).
+        floor_ok = rows.floor[ok]
+        site_ok = np.array(site_ids, dtype=object)
+        for site_id in set(site_ids):
+            for floor_id in set(floor_ok[site_ok == site_id].tolist()):
+                floor = models[site_id].floors.get(floor_id)
+                if floor is not None and floor.zone_ids:
+                    members = ok[(site_ok == site_id) & (floor_ok == floor_id)]
+                    zone_of[members] = floor.zones_of(rows.xy[members])
         trace = rows.P[:, 0, 0] + rows.P[:, 1, 1]
         accuracy = np.where(np.isfinite(trace), np.sqrt(np.maximum(trace, 0.0)), np.nan)
         qualities = _qualities(rows, ok)
@@ -719,21 +734,21 @@ class MethodEngine:
         for reason in reasons:
             if reason is not None:
                 unfixed[reason] = unfixed.get(reason, 0) + 1
-        xs, ys, zs = rows.xy[:, 0].tolist(), rows.xy[:, 1].tolist(), rows.z.tolist()
-        acc = [None if a != a else a for a in accuracy.tolist()]
-        methods, used, nlos, zones = rows.method.tolist(), rows.used.tolist(), rows.nlos.tolist(), zone_of.tolist()
-        fixes, indices, events = result.fixes, result.report_indices, result.events
-        for i in ok.tolist():
-            report = reports[i]
-            zone = zones[i]
-            fix = Fix(report.tag_id, report.site_id, floors[i], xs[i], ys[i], zs[i], acc[i], methods[i],
-                      list(used[i]) if used[i] else [], list(nlos[i]) if nlos[i] else [], zone,
-                      report.timestamp_s, computed_at, qualities[i])
+        acc = [None if a != a else a for a in accuracy[ok].tolist()]
+        used = [list(u) if u else [] for u in rows.used[ok].tolist()]
+        nlos = [list(u) if u else [] for u in rows.nlos[ok].tolist()]
+        zones = zone_of[ok].tolist()
+        # One C-level pass builds the fixes (a Python loop over 2,048 keyword calls costs more).
+        fixes = list(map(Fix, [r.tag_id for r in fixed], site_ids, floor_ok.tolist(),
+                         rows.xy[ok, 0].tolist(), rows.xy[ok, 1].tolist(), rows.z[ok].tolist(), acc,
+                         rows.method[ok].tolist(), used, nlos, zones, [r.timestamp_s for r in fixed],
+                         repeat(computed_at), [qualities[i] for i in picked]))
+        result.fixes, result.report_indices = fixes, picked
+        events = result.events
+        for i, fix, zone in zip(picked, fixes, zones):
             state = states[i]
             if zone != state.zone_id:
-                self._zone_events(state, fix, models[report.site_id], events)
-            fixes.append(fix)
-            indices.append(i)
+                self._zone_events(state, fix, models[fix.site_id], events)
         return result
 
     def _zone_events(self, state: _TagState, fix: Fix, model: SiteModel, events: list[ZoneEvent]) -> None:
@@ -797,7 +812,8 @@ def _qualities(rows: _Rows, ok: np.ndarray) -> list[dict | None]:
     cov = np.round(P, 8).tolist()
     columns.append([c if f else _ABSENT for c, f in zip(cov, finite.tolist())])
     for i, values in zip(ok.tolist(), zip(*columns)):
-        out[i] = {k: v for k, v in zip(keys, values) if v is not _ABSENT}
+        out[i] = (dict(zip(keys, values)) if _ABSENT not in values
+                  else {k: v for k, v in zip(keys, values) if v is not _ABSENT})
     return out
 
 

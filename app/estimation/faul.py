@@ -728,7 +728,7 @@ class FaulLocator(_RangingMethod):
         return self
 
     def predict(self, batch: RangeBatch) -> Estimate:
-        anchors = self._anchors(batch)
+        self._anchors(batch)  # checks the shape
         n, m = batch.ranges_m.shape
         if self.faul_ is None:
             return Estimate.failed(n, m, SolveStatus.NOT_FITTED, label="faul")

@@ -712,7 +712,6 @@ class MethodEngine:
         computed_at = time.time()
         ok = np.flatnonzero(rows.ok)
         zone_of = np.full(len(reports), None, dtype=object)
-        floors = rows.floor.tolist()
         picked = ok.tolist()
         fixed = [reports[i] for i in picked]
         site_ids = [r.site_id for r in fixed]

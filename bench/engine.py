@@ -83,13 +83,17 @@ def bench(method: str, n_reports: int, repeats: int) -> dict:
         engine = Engine(lambda site_id: model, settings)
         for s in range(0, n_reports, BATCH):
             engine.locate(warm[s:s + BATCH])
-        t0 = time.perf_counter()
-        fixes = sum(len(engine.locate(timed[s:s + BATCH]).fixes) for s in range(0, n_reports, BATCH))
-        engine_s.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
+        # Batch by batch in turn, so load on the shared machine falls on both alike.
+        t_engine = t_solver = 0.0
+        fixes = 0
         for s in range(0, n_reports, BATCH):
+            t0 = time.perf_counter()
+            fixes += len(engine.locate(timed[s:s + BATCH]).fixes)
+            t1 = time.perf_counter()
             solver.predict(timed_arrays.take(slice(s, s + BATCH)))
-        solver_s.append(time.perf_counter() - t0)
+            t_engine, t_solver = t_engine + t1 - t0, t_solver + time.perf_counter() - t1
+        engine_s.append(t_engine)
+        solver_s.append(t_solver)
     engine_rate = n_reports / float(np.median(engine_s))
     solver_rate = n_reports / float(np.median(solver_s))
     return {"engine_reports_per_s": round(engine_rate), "solver_reports_per_s": round(solver_rate),

@@ -24,6 +24,7 @@ from app.services import Services
 from app.streaming.endpoints import router as stream_router
 from app.survey.endpoints import router as survey_router
 from app.resources import STATIC_DIR
+from app.training.endpoints import router as models_router
 
 log = logging.getLogger("locus")
 
@@ -106,7 +107,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_openapi(app)
     app.add_middleware(RequestContext, body_limit=body_limit_for(settings))
     # The deployment router ends in catch-all /sites/{site_id}/{collection} routes: it goes last.
-    for router in (ingestion_router, positions_router, survey_router, stream_router, keys_router, deployment_router):
+    for router in (ingestion_router, positions_router, survey_router, stream_router, keys_router, models_router,
+                   deployment_router):
         app.include_router(router)
 
     @app.get("/api/v1/health", tags=["health"], response_model=Health)

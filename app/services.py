@@ -16,6 +16,7 @@ from app.positions.store import DatabaseReportStore
 from app.storage.db import Database, DatabaseUnavailable, migrate_to_head
 from app.streaming.bus import LocalBus, RedisBus, channel_for
 from app.streaming.hub import Hub
+from app.training.service import DatabaseSource
 
 log = logging.getLogger("locus")
 READY_CHECK_TIMEOUT_S = 3.0
@@ -37,7 +38,10 @@ class Services:
         db = Database(settings.database_url, connect_timeout_s=settings.db_connect_timeout_s,
                       statement_timeout_s=settings.db_statement_timeout_s, retry_after_s=settings.db_retry_after_s)
         migrate_to_head(db.engine)
-        sites = SiteCache(db, wifi_neighbors=settings.wifi_neighbors, recheck_s=settings.site_cache_recheck_s)
+        # One EngineSettings for the engine and the survey models it trains: every setting reaches both.
+        engine_settings = EngineSettings.from_settings(settings)
+        sites = SiteCache(DatabaseSource(db), settings=engine_settings, recheck_s=settings.site_cache_recheck_s,
+                          unavailable=(DatabaseUnavailable,))
         hub = Hub(
             queue_frames=settings.stream_queue_frames,
             max_fixes_per_frame=settings.stream_max_fixes_per_frame,
@@ -52,7 +56,7 @@ class Services:
                 await output(positions, events)
 
         locator = Locator(
-            Engine(sites.get, EngineSettings.from_settings(settings, method=settings.method)),
+            Engine(sites.get, engine_settings),
             reports=DatabaseReportStore(db, sites.get),
             publish=publish,
             batch_max=settings.locate_batch_max,
@@ -95,6 +99,7 @@ class Services:
         if self.mqtt is not None:
             await asyncio.to_thread(self.mqtt.close)
         await self.locator.stop()
+        self.sites.close()
         await self.bus.close()
         self.keys.close()
         self.db.dispose()

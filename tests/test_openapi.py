@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
-import shutil
 import subprocess
 import sys
-from pathlib import Path
 
 import httpx
 import pytest
@@ -58,18 +57,21 @@ def test_every_body_answer_and_error_is_in_the_schema(client):
                 assert "Retry-After" in responses["503"]["headers"], where
 
 
-@pytest.mark.skipif(shutil.which("schemathesis", path=str(Path(sys.executable).parent)) is None,
+@pytest.mark.skipif(importlib.util.find_spec("schemathesis") is None,
                     reason="schemathesis is not installed (pip install '.[test]')")
 def test_schemathesis_finds_no_server_error_and_no_answer_outside_the_schema(live_server, tmp_path):
     """Bounded to ~75 s per dialect. The stateful phase would revoke the fuzzer's own key
     through DELETE /api/v1/keys/{name}, so that one route is left to the keys tests. The seed
-    is fixed: some seeds crash the fuzzer itself in its coverage phase on CPython 3.11 (a
-    SystemError from ``ast`` after a deep recursion, CPython gh-106905), not the server."""
+    is fixed so that a failure can be replayed (LOCUS_SCHEMATHESIS_SEED picks another)."""
     site = "fuzzed"
     with httpx.Client(base_url=live_server.base_url, headers=live_server.headers, timeout=30) as c:
         assert c.put(f"/api/v1/sites/{site}/deployment", json=square_room_deployment(site)).status_code == 200
+    # The fuzzer's strategies for nested schemas can recurse past Python's default limit while
+    # it describes them (and on CPython 3.11 that can end in a SystemError, gh-106905): it runs
+    # with a deeper limit.
+    launcher = "import sys; sys.setrecursionlimit(20000); from schemathesis.cli import schemathesis as cli; cli()"
     command = [
-        str(Path(sys.executable).parent / "schemathesis"), "run", f"{live_server.base_url}/openapi.json",
+        sys.executable, "-c", launcher, "run", f"{live_server.base_url}/openapi.json",
         "-H", f"Authorization: Bearer {live_server.admin_key}",
         "--checks", "not_a_server_error,status_code_conformance,content_type_conformance,"
                     "response_schema_conformance,response_headers_conformance",

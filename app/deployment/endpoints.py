@@ -31,7 +31,7 @@ from app.deployment.schemas import (
 )
 from app.deployment.validation import DeploymentLimits
 from app.errors import NotFound
-from app.locating.engine import METHODS
+from app.estimation.methods import METHODS
 from app.openapi import body_of, errors_for
 
 router = APIRouter(prefix="/api/v1/sites", tags=["deployment"])
@@ -81,6 +81,8 @@ class SiteSettingsOut(BaseModel):
 
 
 _ADAPTERS = {name: TypeAdapter(model) for name, (model, _) in COLLECTIONS.items()}
+# The body of an item route is the item model of its collection.
+ITEM_MODELS = tuple(model for model, _ in COLLECTIONS.values())
 _DOCUMENT = TypeAdapter(DeploymentDocument)
 _SITE_CREATE, _SITE_RENAME, _SETTINGS = TypeAdapter(SiteCreate), TypeAdapter(SiteRename), TypeAdapter(SiteSettingsIn)
 
@@ -253,7 +255,7 @@ def list_items(site_id: SiteId, collection: CollectionName, session: SessionDep,
 
 
 @router.post("/{site_id}/{collection}", status_code=201, response_model=dict, responses=WRITE,
-             openapi_extra=body_of(None, description="One item of the collection, as in the deployment file."))
+             openapi_extra=body_of(ITEM_MODELS, description="One item of the collection, as in the deployment file."))
 async def create_item(site_id: SiteId, collection: CollectionName, request: Request, services: ServicesDep,
                       principal: AdminKey, if_match: IfMatch = None):
     item = await read_json(request, _ADAPTERS[collection])
@@ -271,7 +273,7 @@ def get_item(site_id: SiteId, collection: CollectionName, item_id: ItemId, sessi
 
 @router.put("/{site_id}/{collection}/{item_id}", response_model=dict, responses={
     201: {"description": "Created", "content": {"application/json": {"schema": {"type": "object"}}}}, **WRITE},
-    openapi_extra=body_of(None, description="The item, as in the deployment file."))
+    openapi_extra=body_of(ITEM_MODELS, description="The item, as in the deployment file."))
 async def replace_item(site_id: SiteId, collection: CollectionName, item_id: ItemId, request: Request,
                        services: ServicesDep, principal: AdminKey, if_match: IfMatch = None):
     item = await read_json(request, _ADAPTERS[collection])

@@ -45,8 +45,12 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import sparse
 
+from app.estimation.checks import as_rss
+from app.estimation.contract import Estimate, ScanBatch, SolveStatus, Survey
+
 __all__ = [
     "DEFAULT_SELECTION_GRID",
+    "WifiLocator",
     "WifiEstimate",
     "WifiKnn",
     "represent_rss",
@@ -219,20 +223,8 @@ class WifiKnn:
         this one's distances.
         """
         self._check_settings()
-        rss = self._as_rss(rss_dbm, getattr(self, "n_aps_", None))
+        rss = as_rss(rss_dbm, getattr(self, "n_aps_", None))
         return self._represent(rss)
-
-    @staticmethod
-    def _as_rss(rss_dbm, n_aps: int | None) -> np.ndarray:
-        rss = np.asarray(rss_dbm, dtype=float)
-        if rss.ndim == 1:
-            rss = rss[None, :]
-        if rss.ndim != 2 or (n_aps is not None and rss.shape[1] != n_aps):
-            want = "(q, a)" if n_aps is None else f"(q, {n_aps})"
-            raise ValueError(f"Expected rss_dbm of shape {want}, got {rss.shape}")
-        if np.isinf(rss).any():
-            raise ValueError("Expected finite rss_dbm or NaN for 'not heard', got inf")
-        return rss
 
     # ------------------------------------------------------------------ fit / predict
 
@@ -246,7 +238,7 @@ class WifiKnn:
         floors : (f,) labels (str or int), the floor of each fingerprint.
         """
         self._check_settings()
-        rss = self._as_rss(rss_dbm, None)
+        rss = as_rss(rss_dbm, None)
         f = rss.shape[0]
         pos = np.asarray(positions_m, dtype=float)
         if pos.shape != (f, 2) or not np.isfinite(pos).all():
@@ -300,7 +292,7 @@ class WifiKnn:
         """Estimate position and floor of scans, (q, a) RSS in dBm (NaN = not heard)."""
         if not hasattr(self, "features_"):
             raise ValueError("Expected a fitted WifiKnn: call fit before predict")
-        rss = self._as_rss(rss_dbm, self.n_aps_)
+        rss = as_rss(rss_dbm, self.n_aps_)
         q_all = self._represent(rss) - self._base()
         idx, dist = self._neighbors_batched(q_all, self.n_candidates)
         return self._vote(q_all, idx, dist)
@@ -317,7 +309,7 @@ class WifiKnn:
             raise ValueError(
                 f"Expected 1 <= n_neighbors <= n_samples_fit = {self.features_.shape[0]}, got {n}"
             )
-        rss = self._as_rss(rss_dbm, self.n_aps_)
+        rss = as_rss(rss_dbm, self.n_aps_)
         return self._neighbors_batched(self._represent(rss) - self._base(), n)
 
     def _neighbors_batched(
@@ -727,7 +719,7 @@ def select_wifi_knn(
     if not floor_miss_penalty_m >= 0:
         raise ValueError(f"Expected floor_miss_penalty_m >= 0, got {floor_miss_penalty_m}")
 
-    rss = WifiKnn._as_rss(rss_dbm, None)
+    rss = as_rss(rss_dbm, None)
     f = rss.shape[0]
     pos = np.asarray(positions_m, dtype=float)
     floors_arr = np.asarray(floors, dtype=object)
@@ -839,3 +831,81 @@ def _score_row(est: WifiEstimate, truth_pos, truth_floor, penalty_m: float, para
         "floor_hit_rate": float(1.0 - miss.mean()),
         "failed_rate": float(1.0 - ok.mean()),
     }
+
+
+# --------------------------------------------------------------------------- the method
+
+#: Below this many scans a cross-validated choice of k / metric / representation is noise.
+MIN_SCANS_TO_SELECT = 60
+#: k where the survey is too small to choose one and none is set.
+DEFAULT_NEIGHBORS = 3
+
+
+def scan_groups(survey: Survey) -> np.ndarray:
+    """Each survey scan's reference point: its rp_id, else its floor and position."""
+    return np.array([rp if rp is not None else f"{floor}:{x:.2f}:{y:.2f}"
+                     for rp, floor, (x, y) in zip(survey.scan_rp_ids.tolist(), survey.scan_floors.tolist(),
+                                                  survey.scan_positions_m.tolist())], dtype=object)
+
+
+class WifiLocator:
+    """``wifi``: weighted kNN on the site's survey scans with a floor vote (:class:`WifiKnn`).
+
+    wifi_neighbors : int or None. None: with at least ``MIN_SCANS_TO_SELECT`` scans, k,
+        metric, representation and weighting are chosen by grouped cross-validation on the
+        survey (:func:`select_wifi_knn`); with fewer, k = 3 on the defaults. An int fixes k
+        (the cross-validation still chooses the rest).
+    Covariance: isotropic from the neighbours' weighted spread (``WifiEstimate.accuracy_m``).
+    NO_SIGNAL where nothing in common was heard; NOT_FITTED without scans or APs.
+    """
+
+    kind = "wifi"
+    requires_survey = True
+
+    def __init__(self, *, wifi_neighbors: int | None = None):
+        self.wifi_neighbors = wifi_neighbors
+
+    def get_params(self) -> dict:
+        return {"wifi_neighbors": self.wifi_neighbors}
+
+    def fit(self, survey: Survey) -> "WifiLocator":
+        k = self.wifi_neighbors
+        if k is not None and int(k) < 1:
+            raise ValueError(f"Expected wifi_neighbors >= 1 or None, got {k}")
+        self.n_aps_ = survey.rss_dbm.shape[1]
+        self.knn_, self.selection_ = None, None
+        f = survey.n_scans
+        if f == 0 or self.n_aps_ == 0:
+            return self
+        if f >= MIN_SCANS_TO_SELECT:
+            # Scans of one reference point stay together in the folds.
+            candidates = None if k is None else {"n_neighbors": (int(k),)}
+            self.knn_, self.selection_ = select_wifi_knn(
+                survey.rss_dbm, survey.scan_positions_m, survey.scan_floors, groups=scan_groups(survey),
+                candidates=candidates, rng=0)
+        else:
+            self.knn_ = WifiKnn(n_neighbors=min(int(k or DEFAULT_NEIGHBORS), f)).fit(
+                survey.rss_dbm, survey.scan_positions_m, survey.scan_floors)
+        return self
+
+    def predict(self, batch: ScanBatch) -> Estimate:
+        from app.estimation.fusion import isotropic_covariance
+
+        if not hasattr(self, "n_aps_"):
+            raise ValueError("Expected a fitted WifiLocator: call fit before predict")
+        rss = as_rss(batch.rss_dbm, self.n_aps_)
+        n, a = rss.shape
+        if self.knn_ is None:
+            return Estimate.failed(n, a, SolveStatus.NOT_FITTED, label="wifi")
+        estimate = self.knn_.predict(rss)
+        ok = estimate.status == 0
+        heard = np.isfinite(rss)
+        position = np.column_stack([estimate.position_m, np.full(n, np.nan)])
+        return Estimate(
+            position_m=np.where(ok[:, None], position, np.nan),
+            covariance_m2=np.where(ok[:, None, None], isotropic_covariance(estimate.accuracy_m), np.nan),
+            status=np.where(ok, SolveStatus.OK, SolveStatus.NO_SIGNAL).astype(np.int8),
+            method=np.full(n, "wifi", dtype=object), used_mask=heard & ok[:, None], nlos_mask=np.zeros_like(heard),
+            los_only=np.zeros(n, dtype=bool), floor=np.where(ok, estimate.floor, None).astype(object),
+            quality={"aps_heard": heard.sum(axis=1).astype(float)},
+        )

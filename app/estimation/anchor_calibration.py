@@ -17,34 +17,42 @@ Method
    median, with variance ``sigma^2 / n + link_sigma_floor_m^2``; sigma (one sample's LOS
    noise) is pooled from the within-link spread. A link whose spread fails the variance
    ratio test ``s^2 / sigma^2 > chi2_0.999(n - 1) / (n - 1)`` is *NLOS by spread* (the
-   positive NLOS excess varies from round to round, LOS noise does not). NLOS links are
-   dropped where both of their anchors keep enough other links, and down-weighted
-   (``nlos_sigma_m``) where not.
-2. **Initial layout.** Horizontal distances (known height differences removed), the
-   missing pairs completed by shortest paths over the measured ones (MDS-MAP: Shang, Ruml,
-   Zhang and Fromherz, "Localization from mere connectivity", MobiHoc 2003), classical
-   MDS in the floor plane (Torgerson 1952: the top two eigenvectors of
-   ``B = -1/2 J D^2 J``), then SMACOF on the measured pairs only (de Leeuw 1977; Borg and
-   Groenen, "Modern Multidimensional Scaling", 2nd ed. 2005, ch. 8: the Guttman
-   transform with weights, which handles missing pairs). The layout is moved into the
-   site's frame by the rotation, translation and mirror that best fit the pinned
-   coordinates.
+   positive NLOS excess varies from round to round, LOS noise does not).
+2. **Initial layout**, from every link (NLOS ones down-weighted: their excess is small
+   beside what they say about which side of its neighbours an anchor is on), in the floor
+   plane with known height differences removed, two ways: classical MDS (Torgerson 1952)
+   of the distances completed by shortest paths over the measured pairs (MDS-MAP: Shang,
+   Ruml, Zhang and Fromherz, "Localization from mere connectivity", MobiHoc 2003), then
+   SMACOF on the measured pairs only (Borg and Groenen, "Modern Multidimensional Scaling",
+   2nd ed. 2005, ch. 8: the weighted Guttman transform, which handles missing pairs); and
+   incremental multilateration from the best-shaped triangle (Savvides, Han and
+   Srivastava, MobiCom 2001). Each layout, in both mirror images, is moved onto the pins by
+   the rotation and translation that fit the pinned coordinates best and refined robustly
+   (step 3); the lowest robust cost wins.
 3. **Refinement.** Weighted nonlinear least squares over the free coordinates,
    ``min sum_l w_l (d_l - ||p_i - p_j||)^2 + sum_i (h_i - z_i)^2 / height_sigma^2``
-   (Levenberg-Marquardt, analytic Jacobian), first with Cauchy IRLS weights (a
-   redescending influence, c = 2.385 robust sigmas) from the layout of both mirrors where
-   the pins leave the mirror open to the data, then Baarda's data snooping (Baarda, "A
-   testing procedure for use in geodetic networks", 1968): links whose standardised
-   residual ``r_l sqrt(w_l) / (s sqrt(1 - h_l))`` exceeds ``rejection_threshold`` (s a
-   robust scale >= 1, h_l the leverage) are rejected, the locally worst first, and the
-   fit repeated on the rest.
+   (Levenberg-Marquardt, analytic Jacobian): first IRLS with a redescending loss, Tukey's
+   biweight for links that measured long (as NLOS does) and Cauchy's for links that
+   measured short, with graduated non-convexity (the scale halves from the start's
+   residual spread down to the a-priori sigma); links beyond ``rejection_threshold``
+   robust sigmas of that fit are rejected. NLOS links then leave the fit wherever both of
+   their anchors are placed without them (enough other links, and not all to anchors on
+   one line, which would leave a mirror position open); those that must stay are
+   corrected by the mean NLOS excess measured on the others and given its spread. Then
+   Baarda's data snooping (Baarda, "A testing procedure for use in geodetic networks",
+   1968): the links whose standardised residual ``r_l sqrt(w_l) / (s sqrt(1 - h_l))``
+   exceeds ``rejection_threshold`` (s a robust scale >= 1, h_l the leverage) are
+   rejected, the locally worst first, and the fit is repeated, until none is. Anchors
+   left with too few links, flexible (a null direction of ``J^T W J``) or flip-ambiguous
+   are taken out with a status.
 4. **Uncertainty.** ``C = f (J^T W J)^-1`` over the free coordinates, f the a-posteriori
    variance factor of the fit (``trilateration.variance_factor``: ``max(1, S0^2)``
-   calibrated through F(2, nu)); an anchor's ``sigma_m = sqrt(tr C_i)`` (the 3D RMS error
-   radius; 0 for pinned coordinates). The bound of step 3 at the true positions is
-   :func:`calibration_crlb` (Patwari, Hero, Perkins, Correal and O'Dea, "Relative
-   location estimation in wireless sensor networks", IEEE Trans. Signal Process. 51(8),
-   2003, eq. 7: the Fisher information of the free coordinates given the known ones).
+   calibrated through F(2, nu), ~S0^2 at the redundancy of a network); an anchor's
+   ``sigma_m = sqrt(tr C_i)`` (the 3D RMS error radius; 0 for pinned coordinates). The
+   bound of step 3 at the true positions is :func:`calibration_crlb` (Patwari, Hero,
+   Perkins, Correal and O'Dea, "Relative location estimation in wireless sensor
+   networks", IEEE Trans. Signal Process. 51(8), 2003, eq. 7: the Fisher information of
+   the free coordinates given the known ones).
 
 Pins and heights
 ----------------
@@ -82,8 +90,9 @@ __all__ = [
     "links_needed",
 ]
 
-# Cauchy's tuning constant: 95 % efficiency at the normal (Holland and Welsch 1977).
+# Tuning constants of 95 % efficiency at the normal (Holland and Welsch 1977).
 _CAUCHY_C = 2.385
+_TUKEY_C = 4.685
 # Spread test: a link is NLOS by spread above this quantile of chi2(n-1)/(n-1).
 _SPREAD_QUANTILE = 0.999
 # Samples further than this many robust sigmas from their link's median are dropped.
@@ -638,32 +647,52 @@ def _robust_scale(z: np.ndarray) -> float:
     return max(1.0, 1.4826 * float(np.median(np.abs(z)))) if z.size else 1.0
 
 
-def _irls_cauchy(X: np.ndarray, pr: _Problem, *, outer: int = 30) -> tuple[np.ndarray, float, int]:
-    """Cauchy IRLS: weights ``w / (1 + (z / c s)^2)``, z the whitened residual, s its
-    robust scale re-estimated at each round (it shrinks as the layout improves).
-    Returns the positions, the final scale and the LM iterations taken."""
-    iterations = 0
-    prev = None
-    for _ in range(outer):
-        r, _, _ = _residuals(X, pr)
-        z = r * np.sqrt(pr.w)
-        s = _robust_scale(z)
-        rw = 1.0 / (1.0 + (z / (_CAUCHY_C * s)) ** 2)
-        X, _, it, _ = _lm(X, pr, pr.w * rw, max_iterations=20)
-        iterations += it
-        if prev is not None and np.max(np.abs(rw - prev)) < 1e-3:
-            break
-        prev = rw
-    r, _, _ = _residuals(X, pr)
-    return X, _robust_scale(r * np.sqrt(pr.w)), iterations
+def _robust_weights(z: np.ndarray, s: float) -> np.ndarray:
+    """IRLS weights of whitened residuals ``z`` (measured - modelled) at scale ``s``:
+    Tukey's biweight (c = 4.685 s, 95 % efficiency) for links that measured long, as NLOS
+    links do (their excess is positive), Cauchy's (c = 2.385 s) for links that measured
+    short, which NLOS cannot explain, so a layout that shortens good links to fit NLOS
+    ones pays for it."""
+    long = z > 0
+    t = z / (_TUKEY_C * s)
+    tukey = np.where(np.abs(t) < 1.0, (1.0 - t**2) ** 2, 0.0)
+    cauchy = 1.0 / (1.0 + (z / (_CAUCHY_C * s)) ** 2)
+    return np.where(long, tukey, cauchy)
 
 
-def _cauchy_cost(X: np.ndarray, pr: _Problem, s: float) -> float:
-    """``sum rho(z)`` with Cauchy's rho at scale ``c s`` (+ the height priors' squares)."""
+def _robust_cost(X: np.ndarray, pr: _Problem, s: float) -> float:
+    """The objective whose IRLS weights are :func:`_robust_weights` (+ the height priors)."""
     r, _, rz = _residuals(X, pr)
     z = r * np.sqrt(pr.w)
-    cs = _CAUCHY_C * s
-    return float(np.sum(0.5 * cs**2 * np.log1p((z / cs) ** 2)) + 0.5 * np.sum(pr.zw * rz**2))
+    ct, cc = _TUKEY_C * s, _CAUCHY_C * s
+    t2 = np.minimum((z / ct) ** 2, 1.0)
+    tukey = ct**2 / 6.0 * (1.0 - (1.0 - t2) ** 3)
+    cauchy = 0.5 * cc**2 * np.log1p((z / cc) ** 2)
+    return float(np.sum(np.where(z > 0, tukey, cauchy)) + 0.5 * np.sum(pr.zw * rz**2))
+
+
+def _irls(X: np.ndarray, pr: _Problem, *, outer: int = 40) -> tuple[np.ndarray, float, int]:
+    """IRLS on :func:`_robust_weights` with graduated non-convexity: the scale s starts at
+    the robust scale of the start's residuals and halves each round down to 1 (the
+    a-priori sigma); re-estimating s from the residuals instead lets a compromise that
+    spreads the outliers' error over every link keep a large scale and stay (Blake and
+    Zisserman, "Visual Reconstruction", 1987). Returns the positions, the robust scale of
+    the final residuals and the LM iterations taken."""
+    iterations = 0
+    prev = None
+    r, _, _ = _residuals(X, pr)
+    s = _robust_scale(r * np.sqrt(pr.w))
+    for _ in range(outer):
+        r, _, _ = _residuals(X, pr)
+        rw = _robust_weights(r * np.sqrt(pr.w), s)
+        X, _, it, _ = _lm(X, pr, pr.w * rw, max_iterations=20)
+        iterations += it
+        if s == 1.0 and prev is not None and np.max(np.abs(rw - prev)) < 1e-3:
+            break
+        prev = rw
+        s = max(1.0, 0.5 * s)
+    r, _, _ = _residuals(X, pr)
+    return X, _robust_scale(r * np.sqrt(pr.w)), iterations
 
 
 def _padded_inverse(N: np.ndarray) -> np.ndarray:
@@ -1009,7 +1038,7 @@ class _Calibration:
 
         def robust(X: np.ndarray) -> tuple[np.ndarray, float, _Problem]:
             pr_ = self._problem(X, active, self.fit)
-            Xl, s, it = _irls_cauchy(X[act], pr_)
+            Xl, s, it = _irls(X[act], pr_)
             self.iterations += it
             X = X.copy()
             X[act] = Xl
@@ -1032,7 +1061,7 @@ class _Calibration:
                     )
                 fits.append(robust(placed(moved)))
         s = min(f[1] for f in fits)
-        best = min(fits, key=lambda f: _cauchy_cost(f[0][act], f[2], s))[0]
+        best = min(fits, key=lambda f: _robust_cost(f[0][act], f[2], s))[0]
 
         # Do the pins tell the mirror image apart? Only if the mirrored solution cannot be
         # moved onto them.
@@ -1099,9 +1128,20 @@ class _Calibration:
             pr = self._problem(X, active, fit)
             Xl = X[act]
             if not robust_done:
-                Xl, _, it = _irls_cauchy(Xl, pr)
+                # Links far off the robust fit leave before any least-squares compromise.
+                Xl, s, it = _irls(Xl, pr)
                 self.iterations += it
                 robust_done = True
+                X = X.copy()
+                X[act] = Xl
+                r, _, _ = _residuals(Xl, pr)
+                far = np.abs(r * np.sqrt(pr.w)) > self.threshold * s
+                if far.any():
+                    idx = np.flatnonzero(fit)[far]
+                    fit[idx] = False
+                    self.link_status[idx] = LinkStatus.RESIDUAL
+                    active, fit = self._drop(np.zeros(0, dtype=np.int64), AnchorStatus.TOO_FEW_LINKS, active, fit, X)
+                    continue
             Xl, _, it, converged = _lm(Xl, pr, pr.w)
             self.iterations += it
             X = X.copy()

@@ -105,8 +105,9 @@ _MIN_DISTANCE_M = 1e-9
 _NULL_EIGENVALUE = 1e-11
 # A solved height whose 1-sigma exceeds this is not observed by the geometry.
 _MAX_FREE_HEIGHT_SIGMA_M = 0.5
-# Pins whose mirror image of the layout fits them this well do not tell the mirror apart.
-_MIRROR_TOLERANCE_M = 0.1
+# Pins that another placement of the layout (mirror image, half-turn) fits this well do
+# not fix the frame.
+_FRAME_TOLERANCE_M = 0.1
 # An anchor whose mirror image across its neighbours' line fits its links within this much
 # of its own (a chi-square margin in the fit's unit-weight variance) is flip-ambiguous.
 _FLIP_MARGIN = 25.0
@@ -403,47 +404,40 @@ def _rotation(theta: float, mirror: int) -> np.ndarray:
     return np.array([[c, -s], [s, c]]) @ np.diag([1.0, float(mirror)])
 
 
-def _align(Y: np.ndarray, pins_xy: np.ndarray, mirror: int) -> tuple[np.ndarray, float, np.ndarray]:
-    """Rotation + translation (after ``mirror``) of the layout ``Y`` (k, 2) that best fits
-    the pinned coordinates ``pins_xy`` (k, 2, NaN free). Returns the moved layout, the
-    RMS misfit and the (n_pinned, 3) Jacobian of the pin residuals w.r.t. (theta, tx, ty)."""
+def _alignments(Y: np.ndarray, pins_xy: np.ndarray, mirror: int) -> list[tuple[np.ndarray, float, np.ndarray]]:
+    """Every rotation + translation (after ``mirror``) of the layout ``Y`` (k, 2) that fits
+    the pinned coordinates ``pins_xy`` (k, 2, NaN free) locally best, the best first: one
+    for pinned points, two when a single coordinate gives the axis (a half-turn keeps it).
+    Each is (the moved layout, the RMS misfit, the (n_pinned, 3) Jacobian of the pin
+    residuals w.r.t. (theta, tx, ty))."""
     rows, cols = np.nonzero(np.isfinite(pins_xy))
     target = pins_xy[rows, cols]
     Q = Y @ np.diag([1.0, float(mirror)])
-    # Linear in (c, s, tx, ty) once c^2 + s^2 = 1 is relaxed.
-    qx, qy = Q[rows, 0], Q[rows, 1]
-    A = np.where(cols[:, None] == 0,
-                 np.column_stack([qx, -qy, np.ones_like(qx), np.zeros_like(qx)]),
-                 np.column_stack([qy, qx, np.zeros_like(qx), np.ones_like(qx)]))
-    sol, *_ = np.linalg.lstsq(A, target, rcond=None)
-    theta = float(np.arctan2(sol[1], sol[0])) if np.hypot(sol[0], sol[1]) > 0 else 0.0
-    best = None
-    for t0 in (theta, theta + np.pi / 2, theta + np.pi, theta - np.pi / 2):
-        th = t0
-        for _ in range(50):  # Gauss-Newton in (theta, tx, ty)
-            R = _rotation(th, 1)
-            P = Q @ R.T
-            t = np.array([np.mean(target[cols == c] - P[rows[cols == c], c]) if (cols == c).any() else 0.0
-                          for c in (0, 1)])
-            res = P[rows, cols] + t[cols] - target
-            dP = Q @ np.array([[-np.sin(th), -np.cos(th)], [np.cos(th), -np.sin(th)]]).T
-            Jt = dP[rows, cols]
-            Jfull = np.column_stack([Jt, cols == 0, cols == 1]).astype(float)
-            step, *_ = np.linalg.lstsq(Jfull, -res, rcond=None)
-            th += step[0]
-            if abs(step[0]) < 1e-12:
-                break
-        R = _rotation(th, 1)
-        P = Q @ R.T
+
+    def at(th):
+        P = Q @ _rotation(th, 1).T
         t = np.array([np.mean(target[cols == c] - P[rows[cols == c], c]) if (cols == c).any() else 0.0
                       for c in (0, 1)])
         res = P[rows, cols] + t[cols] - target
-        rms = float(np.sqrt(np.mean(res**2)))
-        if best is None or rms < best[1] - 1e-12:
-            dP = Q @ np.array([[-np.sin(th), -np.cos(th)], [np.cos(th), -np.sin(th)]]).T
-            Jfull = np.column_stack([dP[rows, cols], cols == 0, cols == 1]).astype(float)
-            best = (P + t, rms, Jfull)
-    return best
+        dP = Q @ np.array([[-np.sin(th), -np.cos(th)], [np.cos(th), -np.sin(th)]]).T
+        J = np.column_stack([dP[rows, cols], cols == 0, cols == 1]).astype(float)
+        return P + t, res, J
+
+    found: list[tuple[float, tuple]] = []
+    for t0 in np.arange(8) * np.pi / 4:
+        th = float(t0)
+        for _ in range(50):  # Gauss-Newton in (theta, tx, ty), t eliminated
+            _, res, J = at(th)
+            step = np.linalg.lstsq(J, -res, rcond=None)[0][0]
+            th += step
+            if abs(step) < 1e-12:
+                break
+        th = float(np.mod(th, 2 * np.pi))
+        if any(abs(np.angle(np.exp(1j * (th - o)))) < 1e-4 for o, _ in found):
+            continue
+        moved, res, J = at(th)
+        found.append((th, (moved, float(np.sqrt(np.mean(res**2))), J)))
+    return sorted((f for _, f in found), key=lambda f: f[1])
 
 
 def _trilaterate_2d(P: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -848,6 +842,8 @@ class _Calibration:
         # Free coordinates: x and y unless pinned; z unless pinned or its height is known.
         self.free_count = (~pinned[:, 0]).astype(int) + (~pinned[:, 1]) + (~self.z_known)
         self.fully_pinned = pinned.all(axis=1)
+        # Known heights the ranges cannot observe (level links) are held at their value.
+        self.z_held = np.zeros(n, dtype=bool)
         self.d = links.distance_m.copy()  # the distances fitted (kept NLOS links corrected)
         self.kept_nlos = np.zeros(L, dtype=bool)
         self.suffices = np.zeros(n, dtype=bool)
@@ -923,6 +919,14 @@ class _Calibration:
         self.sigma = np.where(keep_nlos, np.hypot(links.sigma_m, self.nlos_sigma), links.sigma_m)
         self.link_status[inside & links.nlos_power & ~keep_nlos] = LinkStatus.NLOS_POWER
         self.link_status[inside & links.nlos_spread & ~keep_nlos] = LinkStatus.NLOS_SPREAD
+
+        # Known heights that the links barely see (under a tenth of the prior's information)
+        # are held at their value: second-order pulls would move them on noise.
+        z_info, _ = self._level_information(X, active, self.fit)
+        self.z_held = (active & np.isfinite(self.heights) & ~np.isfinite(self.pins[:, 2])
+                       & (z_info < 0.1 / self.height_sigma**2))
+        X = X.copy()
+        X[self.z_held, 2] = self.heights[self.z_held]
         return self._refine(X, active)
 
     def _flip_ambiguous(self, X: np.ndarray, a: int, fit: np.ndarray, scale: float = 1.0, *, dims: int = 2) -> bool:
@@ -1049,7 +1053,7 @@ class _Calibration:
         fits = []
         for Y in (Y_mds, Y_build):
             for mirror in (1, -1):
-                moved, _, J = _align(Y, pins_xy, mirror)
+                moved, _, J = _alignments(Y, pins_xy, mirror)[0]
                 sv = np.linalg.svd(J, compute_uv=False)
                 if sv.size < 3 or sv[-1] < 1e-6 * max(sv[0], 1.0):
                     raise CalibrationError(
@@ -1063,23 +1067,37 @@ class _Calibration:
         s = min(f[1] for f in fits)
         best = min(fits, key=lambda f: _robust_cost(f[0][act], f[2], s))[0]
 
-        # Do the pins tell the mirror image apart? Only if the mirrored solution cannot be
-        # moved onto them.
-        mirrored, misfit, _ = _align(best[act, :2], pins_xy, -1)
-        if misfit >= _MIRROR_TOLERANCE_M:
+        # Do the pins fix the layout? Not if it can be moved onto them another way too: its
+        # mirror image (pinned points on one line), or a half-turn (an axis given by one
+        # coordinate of one anchor).
+        Yb = best[act, :2]
+        others = [moved for mirror in (1, -1) for moved, misfit, _ in _alignments(Yb, pins_xy, mirror)
+                  if misfit < _FRAME_TOLERANCE_M and np.abs(moved - Yb).max() > _FRAME_TOLERANCE_M]
+        if not others:
             return best
         hinted = act[np.isfinite(self.hints[act]).all(axis=1)]
         if hinted.size == 0:
             raise CalibrationError(
                 "pins",
-                f"the pins leave the layout's mirror image open: the mirror image of the layout fits the pinned "
-                f"coordinates of {_names(holders, self.ids)} within {misfit:.3f} m (pinned points on one line, or "
-                "only an origin and an axis); pin a third anchor off their line, or give a side (a rough position "
-                "that picks the mirror image)",
+                f"the pins leave the layout's mirror image open: the pinned coordinates of "
+                f"{_names(holders, self.ids)} hold the layout {len(others) + 1} ways (mirrored across their line, "
+                "or turned half round when one coordinate gives the axis); pin a third anchor off their line, or "
+                "give a side (a rough position of an anchor away from the pinned ones picks the way)",
                 anchors=holders,
             )
-        other = robust(placed(mirrored))[0]
-        return min((best, other), key=lambda X: float(np.sum((X[hinted, :2] - self.hints[hinted]) ** 2)))
+        candidates = [best] + [robust(placed(moved))[0] for moved in others]
+        miss = np.array([np.sqrt(np.mean(np.sum((X[hinted, :2] - self.hints[hinted]) ** 2, axis=1)))
+                         for X in candidates])
+        order = np.argsort(miss)
+        if miss[order[1]] < max(2.0 * miss[order[0]], miss[order[0]] + 0.5):
+            raise CalibrationError(
+                "pins",
+                f"the side given ({_names(hinted, self.ids)}) does not pick one of the {len(candidates)} ways the "
+                f"pins hold the layout (it is {miss[order[0]]:.2f} m from one and {miss[order[1]]:.2f} m from "
+                "another): give the rough position of an anchor away from the pinned ones and from their line",
+                anchors=hinted,
+            )
+        return candidates[order[0]]
 
     def _free_heights(self, X: np.ndarray, active: np.ndarray) -> np.ndarray:
         """Start each unknown height at the best of a 1D grid over its links (a height
@@ -1106,11 +1124,12 @@ class _Calibration:
         local = np.full(self.n, -1)
         local[act] = np.arange(act.size)
         free = ~np.isfinite(self.pins[act])
+        free[:, 2] &= ~self.z_held[act]
         p = int(free.sum())
         pindex = np.full((act.size, 3), p, dtype=np.int64)
         pindex[free] = np.arange(p)
         pr = self.links.pairs[fit]
-        zsel = act[np.isfinite(self.heights[act]) & ~np.isfinite(self.pins[act, 2])]
+        zsel = act[np.isfinite(self.heights[act]) & free[:, 2]]
         return _Problem(
             pindex=pindex, p=p, li=local[pr[:, 0]], lj=local[pr[:, 1]], d=self.d[fit],
             w=1.0 / self.sigma[fit] ** 2, zi=local[zsel], zval=self.heights[zsel],
@@ -1222,6 +1241,7 @@ class _Calibration:
         cov = np.full((self.n, 3, 3), np.nan)
         blocks = C[pr.pindex[:, :, None], pr.pindex[:, None, :]] * factor
         cov[act] = blocks
+        cov[self.z_held & active, 2, 2] = self.height_sigma**2  # the prior's, which alone holds them
         self.status[act] = np.where(self.fully_pinned[act], AnchorStatus.PINNED, AnchorStatus.PLACED)
 
         # A solved height that nothing observes is missing input, not a position.
@@ -1263,6 +1283,30 @@ class _Calibration:
             nlos_excess_sigma_m=self.nlos_excess[1],
         )
 
+    def _level_information(self, X: np.ndarray, active: np.ndarray, fit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n,) information on z and (n,) mean information on x, y that each anchor's links
+        carry in the most level configuration the known heights allow: every height moved
+        towards a common level m (the median pinned z, else the median known height) by up
+        to 3 of its sigmas (pinned z stay; unknown heights reach m). Ranges between anchors
+        at one height say nothing on z to first order (a distance depends on dz^2), so
+        only height differences the heights are sure of make z observable."""
+        known_z = np.where(np.isfinite(self.pins[:, 2]), self.pins[:, 2], self.heights)
+        pinned_z = np.isfinite(self.pins[:, 2]) & active
+        known = self.z_known & active
+        m = float(np.median(known_z[pinned_z] if pinned_z.any() else known_z[known])) if known.any() else 0.0
+        slack = np.where(pinned_z, 0.0, np.where(np.isfinite(self.heights), 3.0 * self.height_sigma, np.inf))
+        delta = np.where(known, known_z - m, 0.0)
+        flat = X.copy()
+        flat[:, 2] = m + np.sign(delta) * np.maximum(np.abs(delta) - slack, 0.0)
+        pr = self.links.pairs[fit]
+        diff = flat[pr[:, 0]] - flat[pr[:, 1]]
+        u2 = (diff / np.maximum(np.linalg.norm(diff, axis=1), _MIN_DISTANCE_M)[:, None]) ** 2
+        w = 1.0 / self.sigma[fit] ** 2
+        ends = np.concatenate([pr[:, 0], pr[:, 1]])
+        z_info = np.bincount(ends, weights=np.tile(w * u2[:, 2], 2), minlength=self.n)
+        xy_info = np.bincount(ends, weights=np.tile(w * 0.5 * (u2[:, 0] + u2[:, 1]), 2), minlength=self.n)
+        return z_info, xy_info
+
     def _blind_heights(self, X: np.ndarray, active: np.ndarray, fit: np.ndarray, cov: np.ndarray,
                        factor: float) -> np.ndarray:
         """Anchors whose height is solved but not observed: ranges between anchors at one
@@ -1274,19 +1318,8 @@ class _Calibration:
         free_z = act[~self.z_known[act]]
         if free_z.size == 0:
             return free_z
-        flat = X.copy()
-        known = self.z_known & active
-        flat[free_z, 2] = np.median(X[known, 2]) if known.any() else 0.0
-        pr = self._problem(flat, active, fit)
-        N, _, _, _ = _normal_equations(flat[act], pr, pr.w)
-        local = np.full(self.n, -1)
-        local[act] = np.arange(act.size)
-        pz = pr.pindex[local[free_z], 2]
-        scale = np.sqrt(np.maximum(np.diag(N), 1e-300))
-        vals, vecs = np.linalg.eigh(N / scale[:, None] / scale[None, :])
-        null = vals < 1e-8 * max(vals[-1], 1e-300)
-        weight = np.abs(vecs[:, null]).max(axis=1) if null.any() else np.zeros(pr.p)
-        flat_blind = weight[pz] > 1e-3
+        z_info, xy_info = self._level_information(X, active, fit)
+        flat_blind = z_info[free_z] <= 1e-6 * xy_info[free_z]
         sz = np.sqrt(np.maximum(cov[free_z, 2, 2], 0.0))
         mirrored = np.array([self._flip_ambiguous(X, a, fit, np.sqrt(factor), dims=3) for a in free_z])
         return free_z[flat_blind | ~(sz <= _MAX_FREE_HEIGHT_SIGMA_M) | mirrored]

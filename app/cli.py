@@ -1,4 +1,4 @@
-"""The ``locus`` command: serve, demo, simulate, deploy, fingerprints, eval, dataset."""
+"""The ``locus`` command: serve, demo, simulate, deploy, fingerprints, eval, dataset, anchors."""
 
 from __future__ import annotations
 
@@ -247,6 +247,7 @@ def cmd_dataset_convert(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from app.calibration.cli import add_commands as add_anchor_commands
     from app.config import NLOS_CLASSIFIERS
 
     parser = argparse.ArgumentParser(prog="locus", description=__doc__)
@@ -322,6 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
     conv.add_argument("src")
     conv.add_argument("out_dir")
     conv.set_defaults(func=cmd_dataset_convert)
+    add_anchor_commands(sub)
     return parser
 
 

@@ -11,6 +11,7 @@ from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
 from app import __version__
+from app.calibration.endpoints import router as calibration_router
 from app.config import Settings, get_settings
 from app.deployment.endpoints import router as deployment_router
 from app.errors import install_error_handlers
@@ -46,7 +47,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     install_error_handlers(app)
     # The deployment router ends in catch-all /sites/{site_id}/{collection} routes: it goes last.
-    for router in (ingestion_router, positions_router, survey_router, stream_router, deployment_router):
+    for router in (ingestion_router, positions_router, survey_router, stream_router, calibration_router, deployment_router):
         app.include_router(router)
 
     @app.get("/api/v1/health", tags=["health"])

@@ -257,3 +257,20 @@ class LatestPosition(Base):
     site_id: Mapped[str] = mapped_column(String(64), _site_fk())
     timestamp: Mapped[datetime]
     fix: Mapped[dict] = mapped_column(JSON)
+
+
+class AnchorRange(Base):
+    """One anchor-to-anchor range sample (CONTRACT §10), the input of anchor self-calibration."""
+
+    __tablename__ = "anchor_ranges"
+    __table_args__ = (Index("ix_anchor_ranges_site_time", "site_id", "timestamp"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    site_id: Mapped[str] = mapped_column(String(64), _site_fk())
+    from_anchor: Mapped[str] = mapped_column(String(64))
+    to_anchor: Mapped[str] = mapped_column(String(64))
+    distance_m: Mapped[float] = mapped_column(Float)
+    rx_power_dbm: Mapped[float | None] = mapped_column(Float)
+    fp_power_dbm: Mapped[float | None] = mapped_column(Float)
+    timestamp: Mapped[datetime]
+    received_at: Mapped[datetime] = mapped_column(default=utcnow)

@@ -542,6 +542,68 @@ def _fill_from(Y: np.ndarray, Z: np.ndarray) -> np.ndarray:
     return out
 
 
+def _articulation_points(adj: list[set[int]], *, removed: int) -> list[int]:
+    """Articulation points of the graph ``adj`` without vertex ``removed`` (Hopcroft and
+    Tarjan 1973, iterative depth-first search)."""
+    k = len(adj)
+    disc = [-1] * k
+    low = [0] * k
+    points = set()
+    timer = 0
+    for root in range(k):
+        if root == removed or disc[root] >= 0:
+            continue
+        disc[root] = low[root] = timer
+        timer += 1
+        children = 0
+        stack = [(root, -1, iter(adj[root]))]
+        while stack:
+            node, parent, it = stack[-1]
+            advanced = False
+            for nxt in it:
+                if nxt == removed or nxt == parent:
+                    continue
+                if disc[nxt] < 0:
+                    disc[nxt] = low[nxt] = timer
+                    timer += 1
+                    if node == root:
+                        children += 1
+                    stack.append((nxt, node, iter(adj[nxt])))
+                    advanced = True
+                    break
+                low[node] = min(low[node], disc[nxt])
+            if not advanced:
+                stack.pop()
+                if stack:
+                    up = stack[-1][0]
+                    low[up] = min(low[up], low[node])
+                    if up != root and low[node] >= disc[up]:
+                        points.add(up)
+        if children > 1:
+            points.add(root)
+    return sorted(points)
+
+
+def _components(adj: list[set[int]], *, removed: tuple[int, ...]) -> list[np.ndarray]:
+    """Connected components of ``adj`` without the ``removed`` vertices."""
+    seen = set(removed)
+    parts = []
+    for start in range(len(adj)):
+        if start in seen:
+            continue
+        part, todo = [], [start]
+        seen.add(start)
+        while todo:
+            node = todo.pop()
+            part.append(node)
+            for nxt in adj[node]:
+                if nxt not in seen:
+                    seen.add(nxt)
+                    todo.append(nxt)
+        parts.append(np.array(part, dtype=np.int64))
+    return parts
+
+
 # --------------------------------------------------------------------------- refinement
 
 
@@ -578,10 +640,10 @@ def _normal_equations(X: np.ndarray, pr: _Problem, w: np.ndarray):
     cols = np.concatenate([0 * Pi[:, :, None] + Pi[:, None, :], 0 * Pj[:, :, None] + Pj[:, None, :],
                            0 * Pi[:, :, None] + Pj[:, None, :], 0 * Pj[:, :, None] + Pi[:, None, :]])
     vals = np.concatenate([wuu, wuu, -wuu, -wuu])
-    N = np.bincount((rows * p1 + cols).ravel(), weights=vals.ravel(), minlength=p1 * p1).reshape(p1, p1)
+    N = np.bincount((rows * p1 + cols).ravel(), weights=vals.ravel(), minlength=p1 * p1).astype(float).reshape(p1, p1)
     wr = (w * r)[:, None] * u
     g = np.bincount(np.concatenate([Pi.ravel(), Pj.ravel()]), weights=np.concatenate([-wr.ravel(), wr.ravel()]),
-                    minlength=p1)
+                    minlength=p1).astype(float)
     pz = pr.pindex[pr.zi, 2]
     N[pz, pz] += pr.zw
     np.add.at(g, pz, -pr.zw * rz)
@@ -604,6 +666,8 @@ def _lm(X: np.ndarray, pr: _Problem, w: np.ndarray, *, max_iterations: int = 100
     """Levenberg-Marquardt on ``1/2 sum w r^2`` (+ the height priors) with fixed weights."""
     lam = 1e-4
     cost = _cost(X, pr, w)
+    if pr.p == 0:
+        return X, cost, 0, True
     converged = False
     it = 0
     for it in range(1, max_iterations + 1):
@@ -913,6 +977,14 @@ class _Calibration:
             if self._flip_ambiguous(X, a, good):
                 suffices[a] = False
         keep_nlos = nlos & inside & ~(suffices[links.pairs[:, 0]] & suffices[links.pairs[:, 1]])
+        # Nor where dropping them leaves part of the network free to swing (a hinge).
+        act = np.flatnonzero(active)
+        self.sigma = np.where(keep_nlos, np.hypot(links.sigma_m, self.nlos_sigma), links.sigma_m)
+        pr = self._problem(X, active, good | keep_nlos)
+        swinging = np.zeros(n, dtype=bool)
+        swinging[act[self._null_moves(_normal_equations(X[act], pr, pr.w)[0], pr).any(axis=1)]] = True
+        suffices &= ~swinging
+        keep_nlos |= nlos & inside & (swinging[links.pairs[:, 0]] | swinging[links.pairs[:, 1]])
         self.fit = good | keep_nlos
         self.kept_nlos = keep_nlos
         self.suffices = suffices
@@ -1200,6 +1272,14 @@ class _Calibration:
             if flipped.size:
                 active, fit = self._drop(flipped, AnchorStatus.NOT_RIGID, active, fit, X)
                 continue
+
+            # Parts of the network that fit the ranges as well elsewhere: not globally rigid.
+            sigma = np.sqrt(np.maximum(np.trace(C[pr.pindex[:, :, None], pr.pindex[:, None, :]], axis1=1, axis2=2),
+                                       0.0)) * s
+            loose = self._not_globally_rigid(X, active, fit, pr, N, h, sigma)
+            if loose.size:
+                active, fit = self._drop(loose, AnchorStatus.NOT_RIGID, active, fit, X)
+                continue
             return X, active, fit, converged
 
     def _nlos_excess(self, X: np.ndarray, active: np.ndarray, fit: np.ndarray) -> tuple[float, float] | None:
@@ -1341,19 +1421,76 @@ class _Calibration:
             if anchors.size == 0:
                 return active, fit
 
-    def _flexible(self, N: np.ndarray, pr: _Problem, act: np.ndarray) -> np.ndarray:
-        """Anchors (global indices) that a null direction of ``N`` moves. A null direction
-        through a height nothing fixes is missing input: that raises."""
+    def _not_globally_rigid(self, X, active, fit, pr: _Problem, N, h, sigma) -> np.ndarray:
+        """Anchors (global indices) that another placement fits as well. In the plane a
+        generic network has one realisation iff it is 3-connected and redundantly rigid
+        (Jackson and Jordan, "Connected rigidity matroids and unique realizations of
+        graphs", J. Comb. Theory B 94, 2005); the pinned anchors count as one rigid body.
+        So: (1) a part that two anchors cut off from the pinned ones can be reflected
+        across their line, every range kept; it is ambiguous where that moves an anchor by
+        more than 3 sigma. (2) A part that one link alone holds rigid (leverage 1) can
+        swing to another place that fits that link too."""
+        act = np.flatnonzero(active)
+        k = act.size
+        local = np.full(self.n, -1)
+        local[act] = np.arange(k)
+        ends = local[self.links.pairs[fit]]
+        pinned = np.isfinite(self.pins[act, :2]).all(axis=1)
+        adj: list[set[int]] = [set() for _ in range(k)]
+        for a, b in ends:
+            adj[a].add(int(b))
+            adj[b].add(int(a))
+        ground = np.flatnonzero(pinned)
+        for a in ground:  # the pinned anchors are one rigid body
+            adj[a].update(int(b) for b in ground if b != a)
+        loose = np.zeros(k, dtype=bool)
+        xy = X[act, :2]
+        for u in range(k):
+            for v in _articulation_points(adj, removed=u):
+                if v < u:
+                    continue
+                line = xy[v] - xy[u]
+                length = np.linalg.norm(line)
+                if length < 1e-9:
+                    continue
+                e = line / length
+                for part in _components(adj, removed=(u, v)):
+                    if pinned[part].any():
+                        continue
+                    rel = xy[part] - xy[u]
+                    off = rel @ np.array([-e[1], e[0]])
+                    if (2.0 * np.abs(off) > 3.0 * sigma[part] + 1e-9).any():
+                        loose[part] = True
+        # (2) links whose leverage is 1: take each out, see what swings.
+        critical = np.flatnonzero(h > 1.0 - 1e-6)
+        for c in critical:
+            keep = np.ones(pr.li.size, dtype=bool)
+            keep[c] = False
+            sub = _Problem(pindex=pr.pindex, p=pr.p, li=pr.li[keep], lj=pr.lj[keep], d=pr.d[keep], w=pr.w[keep],
+                           zi=pr.zi, zval=pr.zval, zw=pr.zw)
+            N_c, _, _, _ = _normal_equations(X[act], sub, sub.w)
+            loose |= self._null_moves(N_c, sub)[:, :2].any(axis=1)
+        return act[loose]
+
+    def _null_moves(self, N: np.ndarray, pr: _Problem) -> np.ndarray:
+        """(k, 3) bool: coordinates (of the active anchors, in ``pr``'s order) that a null
+        direction of ``N`` moves."""
+        moved = np.zeros(pr.pindex.shape, dtype=bool)
         if N.shape[0] == 0:
-            return np.zeros(0, dtype=np.int64)
+            return moved
         scale = np.sqrt(np.maximum(np.diag(N), 1e-300))
         vals, vecs = np.linalg.eigh(N / scale[:, None] / scale[None, :])
         null = vals < _NULL_EIGENVALUE * max(vals[-1], 1e-300)
         if not null.any():
-            return np.zeros(0, dtype=np.int64)
+            return moved
         weight = np.zeros(pr.p + 1)
         weight[: pr.p] = np.abs(vecs[:, null]).max(axis=1)
-        moved = weight[pr.pindex] > 1e-3  # (k, 3)
+        return weight[pr.pindex] > 1e-3
+
+    def _flexible(self, N: np.ndarray, pr: _Problem, act: np.ndarray) -> np.ndarray:
+        """Anchors (global indices) that a null direction of ``N`` moves. A null direction
+        through a height nothing fixes is missing input: that raises."""
+        moved = self._null_moves(N, pr)
         blind = act[moved[:, 2] & ~self.z_known[act]]
         if blind.size:
             raise CalibrationError(

@@ -86,7 +86,8 @@ class CalibrateIn(_Strict):
     anchors: list[EntityId] | None = Field(
         default=None, min_length=1,
         description="Anchors to place (default: every anchor of the pins' floor that has ranges).")
-    since: EpochS | None = Field(default=None, description="Use only ranges from this time on. " + _TIME_DOC["description"],
+    since: EpochS | None = Field(default=None,
+                                 description="Use only ranges from this time on. " + _TIME_DOC["description"],
                                  json_schema_extra=_TIME_DOC["json_schema_extra"])
     height_sigma_m: float | None = Field(
         default=0.05, gt=0.0, le=100.0, allow_inf_nan=False,

@@ -132,7 +132,8 @@ def _pins(request: CalibrateIn, anchors: dict, errors: list[dict]) -> list[tuple
         if pin.id not in anchors:
             errors.append({"field": f"pinned[{i}]", "message": f"unknown anchor {pin.id!r}"})
         elif pin.id in seen:
-            errors.append({"field": f"pinned[{i}]", "message": f"anchor {pin.id!r} pinned twice (also pinned[{seen[pin.id]}])"})
+            errors.append({"field": f"pinned[{i}]",
+                           "message": f"anchor {pin.id!r} pinned twice (also pinned[{seen[pin.id]}])"})
         else:
             seen[pin.id] = i
             pins.append((pin.id, pin.fix))
@@ -223,8 +224,9 @@ def _proposal(doc, floor, ids, deployed, res, *, samples_used: int, version: int
                 reason = (f"after the links that disagree were rejected, too few of its {links} links are left "
                           "to place it")
             else:
-                reason = ("its links do not fix it: not connected to the pinned anchors, flexible, or all to "
-                          "anchors on one line (it could sit mirrored across it)")
+                reason = ("its links do not fix it: not connected to the pinned anchors, flexible, all to anchors "
+                          "on one line, or in a part of the network that fits the ranges as well placed elsewhere "
+                          "(cut off by two anchors, or held by one link): add ranges to other anchors")
             unplaced.append(UnplacedAnchor(id=a, status=status.name.lower(), reason=reason, links=links))
     rejected = []
     for k in res.links_rejected:

@@ -57,12 +57,24 @@ Method
 Pins and heights
 ----------------
 ``pinned_m`` holds trusted coordinates (NaN = free). The floor plane's frame has three
-continuous degrees of freedom (x, y, rotation) and a mirror: pin at least an origin (x and
-y of one anchor), an axis (x or y of a second) and a side (a third pinned anchor off their
-line, or a rough position in ``side_hint_m`` that only picks the mirror image), or three
-anchors. Heights: ranges between anchors at similar heights barely observe z, so a known
-mount height (``heights_m``, within ``height_sigma_m``) constrains it; a pinned z fixes it;
-an anchor with neither has its height solved, which the geometry must allow.
+continuous degrees of freedom (x, y, rotation) and discrete ones: pin at least an origin
+(x and y of one anchor), an axis (x or y of a second) and a side (a third pinned anchor off
+their line, or a rough position in ``side_hint_m``, which only picks among the placements
+the pins allow: the mirror image, and the half-turn an axis of one coordinate leaves open),
+or three anchors off one line. Heights: ranges between anchors at one height say nothing
+on z to first order (a distance depends on dz^2), so a known mount height (``heights_m``,
+within ``height_sigma_m``) is held where the links barely see z and is a prior where they
+do (anchors at several heights); a pinned z is fixed; an anchor with neither has its z
+solved, which the geometry must allow (else "heights" is raised).
+
+Which anchors are placed
+------------------------
+An anchor needs ``links_needed`` links (its free coordinates + 1, so 3 in the plane) or the
+call raises; after the fit, anchors left short by rejected links are TOO_FEW_LINKS, and
+anchors that another placement fits as well are NOT_RIGID: not connected to the pins,
+flexible, all links to anchors on one line (a mirror position), or in a part of the
+network that is not globally rigid (cut off by two anchors, or held by a single link).
+"""
 """
 
 from __future__ import annotations
@@ -120,7 +132,7 @@ class AnchorStatus(enum.IntEnum):
     PLACED = 0  #: solved (some of its coordinates may be pinned)
     PINNED = 1  #: every coordinate pinned: taken as given
     TOO_FEW_LINKS = 2  #: the links that disagree were rejected, too few are left to place it
-    NOT_RIGID = 3  #: its links do not fix it: not connected to the pinned anchors, or flexible
+    NOT_RIGID = 3  #: its links do not fix it: not tied to the pins, flexible, or it fits elsewhere as well
     NO_RANGES = 4  #: not in the problem: no range to another calibrated anchor
 
 
@@ -930,7 +942,8 @@ class _Calibration:
                 pr = self.links.pairs[(self.links.pairs == a).any(axis=1)]
                 others = [int(b) for b in pr.ravel() if b != a and active[b]]
                 to = f" (to {_names(others, self.ids)})" if others else ""
-                parts.append(f"anchor {_name(int(a), self.ids)} has {int(degree[a])} link{'s' * int(degree[a] != 1)}{to}, "
+                count = int(degree[a])
+                parts.append(f"anchor {_name(int(a), self.ids)} has {count} link{'s' * int(count != 1)}{to}, "
                              f"needs at least {need[a]}")
             raise CalibrationError(
                 "links",

@@ -1,7 +1,7 @@
 """Anchor self-calibration in simulation: accuracy against the Cramer-Rao bound, honesty of
 sigma under NLOS, and how many links per anchor a site needs.
 
-    .venv/bin/python bench/anchor_calibration.py --json            # ~6 minutes on 2 cores
+    .venv/bin/python bench/anchor_calibration.py --json            # ~8 minutes on 2 busy cores
     .venv/bin/python bench/anchor_calibration.py --seeds 20 --json  # a quick look
 
 Every draw ranges anchors through ``app.simulation.channel.UwbChannel`` (LOS sigma 3.5 cm,

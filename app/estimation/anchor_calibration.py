@@ -75,7 +75,6 @@ anchors that another placement fits as well are NOT_RIGID: not connected to the 
 flexible, all links to anchors on one line (a mirror position), or in a part of the
 network that is not globally rigid (cut off by two anchors, or held by a single link).
 """
-"""
 
 from __future__ import annotations
 
@@ -266,8 +265,9 @@ def links_needed(free_coordinates: np.ndarray) -> np.ndarray:
     """Links an anchor needs to be placed: its free coordinates + 1 (0 when fully pinned).
 
     With as many links as free coordinates the position is fixed only up to a mirror
-    (two circles cross twice), so one more is needed; detecting a bad link needs one more
-    still, identifying it two (see the README's "links per anchor").
+    (two circles cross twice), so one more is needed; with it a bad link shows in the
+    residuals but cannot be told from the others, one more still tells it (the README's
+    "links per anchor" measures what a site needs).
 
     free_coordinates : (n,) int, free coordinates of each anchor (x, y, and z where no
     height is known).

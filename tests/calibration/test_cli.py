@@ -112,3 +112,17 @@ def test_the_locus_command_runs_it(files):
     r = subprocess.run([sys.executable, "-m", "app.cli", "anchors", "calibrate", "--deployment", str(deployment),
                         "--ranges", str(ranges), "--pin", "P1"], capture_output=True, text=True)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "too few pins" in r.stderr
+
+
+def test_simulate_ranges_posts_to_a_server(live_server, client, site_id, tmp_path, capsys):
+    truth = flat_site(site_id)
+    assert client.put(f"/api/v1/sites/{site_id}/deployment", json=truth).status_code == 200
+    deployment = tmp_path / "d.json"
+    deployment.write_text(json.dumps(truth))
+    assert run("simulate-ranges", "--deployment", deployment, "--out", tmp_path / "r.jsonl", "--rounds", 3,
+               "--url", live_server.base_url) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["posted"] == summary["samples"] > 300
+    assert client.get(f"/api/v1/sites/{site_id}/anchor-ranges").json()["samples"] == summary["samples"]
+    r = client.post(f"/api/v1/sites/{site_id}/anchors/calibrate", json={"pinned": PINS})
+    assert r.status_code == 200 and len(r.json()["anchors"]) == 16

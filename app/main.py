@@ -13,6 +13,7 @@ from pydantic import BaseModel, Field
 
 from app import __version__
 from app.auth.endpoints import router as keys_router
+from app.calibration.endpoints import router as calibration_router
 from app.config import Settings, get_settings
 from app.deployment.endpoints import router as deployment_router
 from app.errors import install_error_handlers
@@ -108,7 +109,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(RequestContext, body_limit=body_limit_for(settings))
     # The deployment router ends in catch-all /sites/{site_id}/{collection} routes: it goes last.
     for router in (ingestion_router, positions_router, survey_router, stream_router, keys_router, models_router,
-                   deployment_router):
+                   calibration_router, deployment_router):
         app.include_router(router)
 
     @app.get("/api/v1/health", tags=["health"], response_model=Health)

@@ -226,6 +226,18 @@ CASES = [
     ("positions-tag-nul", "GET", "/api/v1/positions", {"params": {"tag_id": "t\u0000"}}, 422, "tag_id"),
     ("quality-maybe", "GET", "/api/v1/positions", {"params": {"quality": "maybe"}}, 422, "quality"),
     ("latest-tag-nul", "GET", "/api/v1/tags/a%00b/position", {}, 422, "tag_id"),
+    # ---- anchor self-calibration
+    ("anchor-range-bool", "POST", f"{ITEMS}/anchor-ranges", {"json": {"ranges": [
+        {"from": "A1", "to": "A2", "distance_m": True}]}}, 422, "ranges[0].distance_m"),
+    ("anchor-range-self", "POST", f"{ITEMS}/anchor-ranges", {"json": {"ranges": [
+        {"from": "A1", "to": "A1", "distance_m": 3.0}]}}, 422, "ranges[0].to"),
+    ("anchor-range-unknown", "POST", f"{ITEMS}/anchor-ranges", {"json": {"ranges": [
+        {"from": "A1", "to": "Z9", "distance_m": 3.0}]}}, 422, "ranges[0].to"),
+    ("anchor-range-deep", "POST", f"{ITEMS}/anchor-ranges", {"content": b'{"ranges": ' + DEEP + b"}",
+                                                              "headers": JSON}, 400, "body"),
+    ("calibrate-no-pins", "POST", f"{ITEMS}/anchors/calibrate", {"json": {"pinned": []}}, 422, "pinned"),
+    ("calibrate-text", "POST", f"{ITEMS}/anchors/calibrate", {"content": b"{}", "headers": {"content-type": "text/plain"}},
+     415, "content-type"),
     # ---- keys
     ("key-bad-scope", "POST", "/api/v1/keys", {"json": {"name": "k1", "scope": "root"}}, 422, "scope"),
     ("key-bad-name", "POST", "/api/v1/keys", {"json": {"name": "k 1", "scope": "read"}}, 422, "name"),

@@ -40,6 +40,15 @@ def cmd_serve(args: argparse.Namespace) -> int:
     # line and a non-zero exit, not a traceback from every worker.
     _database(args).dispose()
     _export_env(settings)
+    if settings.workers > 1 and not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
+        # Workers write their metrics where every worker can read them all (app.metrics).
+        import tempfile
+
+        os.environ["PROMETHEUS_MULTIPROC_DIR"] = tempfile.mkdtemp(prefix="locus-metrics-")
+    if os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
+        from app import metrics
+
+        metrics.reset_process_files()
     if settings.workers > 1 and settings.database_url.startswith("sqlite"):
         log.warning("several workers on SQLite serialise their writes; PostgreSQL scales better")
     if settings.workers > 1 and not settings.redis_url:

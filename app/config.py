@@ -98,6 +98,10 @@ class Settings(BaseSettings):
         default=1.0, ge=0.0, description="How often a worker re-reads a site's version to notice others' edits."
     )
     log_level: str = Field(default="info", description="uvicorn and Locus log level.")
+    metrics_public: bool = Field(
+        default=False, description="Serve GET /metrics without a key (for a Prometheus on a trusted network); "
+                                   "otherwise it needs a read key.",
+    )
 
     # Who may do what (CONTRACT §7) --------------------------------------------------------
     auth: Literal["on", "off"] = Field(

@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from contextlib import asynccontextmanager
 from pathlib import Path
 
-from fastapi import FastAPI
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi import FastAPI, Request, Response
+from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
 
-from app import __version__
+from app import __version__, metrics
+from app.auth.dependencies import bearer, require
 from app.auth.endpoints import router as keys_router
 from app.calibration.endpoints import router as calibration_router
 from app.config import Settings, get_settings
@@ -85,6 +87,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        metrics.forget_dead_processes()
         services = Services.create(settings)
         app.state.services = services
         await services.start()
@@ -114,11 +117,23 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.get("/api/v1/health", tags=["health"], response_model=Health)
     async def health() -> Health:
-        """Liveness: 200 while the process serves, whatever the database is doing."""
+        """Liveness: 200 while the process serves, whatever the database is doing. The counts
+        are the installation's, summed over its worker processes."""
         services: Services = app.state.services
         return Health(status="ok", version=__version__, auth=settings.auth, database=services.db.dialect,
-                      reports_located=services.locator.reports_total, fixes=services.locator.fixes_total,
-                      stream_clients=len(services.hub.subscriptions))
+                      reports_located=int(metrics.total("locus_reports_located")),
+                      fixes=int(metrics.total("locus_fixes")), stream_clients=int(metrics.total("locus_stream_clients")))
+
+    @app.get("/metrics", tags=["health"], response_class=PlainTextResponse, responses={
+        200: {"content": {"text/plain": {"schema": {"type": "string"}}}, "description": "Prometheus text format"},
+        **errors_for(401, 403)})
+    async def prometheus_metrics(request: Request):
+        """Prometheus metrics of the whole installation (every worker). Needs a read key unless
+        LOCUS_METRICS_PUBLIC=true."""
+        if not settings.metrics_public:
+            await require("read")(request, await bearer(request))
+        body, media_type = await asyncio.to_thread(metrics.exposition)
+        return Response(content=body, media_type=media_type)
 
     @app.get("/api/v1/ready", tags=["health"], response_model=Ready, responses={
         503: {"model": Ready, "description": "Not ready; `reasons` says why.",

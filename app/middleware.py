@@ -127,6 +127,7 @@ class RequestContext:
             if swallowing:
                 return
             if message["type"] == "http.response.start":
+                _count_answer(scope, message["status"] if not too_large else 413)
                 if too_large:
                     swallowing = True
                     started = True
@@ -147,6 +148,7 @@ class RequestContext:
                 return
             log.exception("unexpected error answering %s %s (request %s)", scope.get("method"), path, request_id)
             if not started:
+                _count_answer(scope, 500)
                 start, body = _json_answer(500, {
                     "detail": f"internal error; the server's log has the details under request id {request_id}",
                     "errors": [], "request_id": request_id}, request_id=request_id)
@@ -163,6 +165,14 @@ class RequestContext:
             {"field": field, "message": message}]}, request_id=request_id, close=close)
         await send(start)
         await send(body)
+
+
+def _count_answer(scope, status: int) -> None:
+    from app import metrics
+
+    route = scope.get("route")
+    template = getattr(route, "path", None) or ("/static" if scope.get("path", "").startswith("/static/") else "other")
+    metrics.http_requests.labels(template, f"{status // 100}xx").inc()
 
 
 class RequestIdFilter(logging.Filter):

@@ -6,6 +6,7 @@ import asyncio
 import logging
 from dataclasses import dataclass
 
+from app import metrics
 from app.auth import repository as keys_repository
 from app.auth.service import KeyStore
 from app.config import Settings
@@ -121,10 +122,12 @@ class Services:
         if self.mqtt is not None and (problem := self.mqtt.problem()):
             reasons.append(f"broker: {problem}")
         locator = self.locator
+        metrics.locator_lag.set(locator.lag_s)
+        lag_s = metrics.total("locus_locator_lag_seconds") if metrics.MULTIPROCESS else locator.lag_s
         if locator.stalled_since is not None:
             reasons.append("locator: waiting for the database to store fixes")
         elif locator.recovering:
             reasons.append("locator: locating reports stored before the start that have no fix yet")
-        elif locator.lag_s > self.settings.ready_max_lag_s:
-            reasons.append(f"locator: {locator.lag_s:.0f} s behind (LOCUS_READY_MAX_LAG_S={self.settings.ready_max_lag_s:g})")
+        elif lag_s > self.settings.ready_max_lag_s:
+            reasons.append(f"locator: {lag_s:.0f} s behind (LOCUS_READY_MAX_LAG_S={self.settings.ready_max_lag_s:g})")
         return reasons

@@ -178,8 +178,9 @@ class ServerProcess:
 
     Output goes to ``log_path``; ``kill()`` is SIGKILL, with no chance to clean up."""
 
-    def __init__(self, database_url: str, log_path: Path, *, env: dict[str, str] | None = None):
+    def __init__(self, database_url: str, log_path: Path, *, env: dict[str, str] | None = None, workers: int = 1):
         self.database_url = database_url
+        self.workers = workers
         self.log_path = log_path
         self.port = free_port()
         self.env = {**os.environ, "LOCUS_LOG_LEVEL": "info", **(env or {})}
@@ -192,7 +193,8 @@ class ServerProcess:
 
         log = open(self.log_path, "ab")
         self.process = subprocess.Popen(
-            [sys.executable, "-m", "app.cli", "serve", "--port", str(self.port), "--database-url", self.database_url],
+            [sys.executable, "-m", "app.cli", "serve", "--port", str(self.port), "--database-url", self.database_url,
+             "--workers", str(self.workers)],
             stdout=log, stderr=subprocess.STDOUT, env=self.env, cwd=REPO_ROOT,
         )
         log.close()

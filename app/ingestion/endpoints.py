@@ -6,9 +6,11 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
+from app import metrics
 from app.auth.dependencies import IngestKey
 from app.bodies import require_media_type
 from app.dependencies import ServicesDep
+from app.errors import LocusError
 from app.ingestion import service
 from app.ingestion.schemas import Accepted, UwbReportIn, WifiScanIn
 from app.openapi import body_of, errors_for
@@ -17,9 +19,7 @@ router = APIRouter(prefix="/api/v1/measurements", tags=["ingestion"])
 ANSWERS = errors_for(400, 401, 403, 413, 415, 422, 503)
 
 
-async def _ingest(request: Request, services: ServicesDep, principal, model, ingest) -> JSONResponse:
-    require_media_type(request)
-    body = await request.body()
+async def _ingest(request: Request, services: ServicesDep, principal, model, ingest, kind: str) -> JSONResponse:
     settings = services.settings
 
     def store() -> service.IngestResult:
@@ -28,7 +28,16 @@ async def _ingest(request: Request, services: ServicesDep, principal, model, ing
         with services.db.unit_of_work() as session:
             return ingest(session, items, services.sites.get, settings, many=many, principal=principal)
 
-    result = await run_in_threadpool(store)  # committed: the reports are stored
+    try:
+        require_media_type(request)
+        body = await request.body()
+        result = await run_in_threadpool(store)  # committed: the reports are stored
+    except LocusError as error:
+        metrics.reports_refused.labels(kind, "http", metrics.refusal_reason(error.status)).inc()
+        raise
+    metrics.reports_received.labels(kind, "http").inc(result.accepted)
+    if result.duplicates:
+        metrics.reports_duplicate.labels(kind, "http").inc(result.duplicates)
     await services.locator.submit(result.reports)
     body = Accepted(accepted=result.accepted, duplicates=result.duplicates, ignored_aps=result.ignored_aps)
     return JSONResponse(status_code=202, content=body.model_dump())
@@ -39,11 +48,11 @@ async def _ingest(request: Request, services: ServicesDep, principal, model, ing
 async def post_uwb(request: Request, services: ServicesDep, principal: IngestKey):
     """UWB ranging reports: ``ranges`` with optional diagnostics, or a FAUL ``distances_m``
     vector. Stored before the 202; a repeated (gateway_id, seq) is accepted once."""
-    return await _ingest(request, services, principal, UwbReportIn, service.ingest_uwb)
+    return await _ingest(request, services, principal, UwbReportIn, service.ingest_uwb, "uwb")
 
 
 @router.post("/wifi", status_code=202, response_model=Accepted, responses=ANSWERS,
              openapi_extra=body_of(WifiScanIn, array=True))
 async def post_wifi(request: Request, services: ServicesDep, principal: IngestKey):
     """WiFi scans. APs the deployment does not list are ignored and counted in ``ignored_aps``."""
-    return await _ingest(request, services, principal, WifiScanIn, service.ingest_wifi)
+    return await _ingest(request, services, principal, WifiScanIn, service.ingest_wifi, "wifi")

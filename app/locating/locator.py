@@ -27,6 +27,7 @@ from collections import deque
 from collections.abc import Awaitable, Callable, Sequence
 from typing import Protocol
 
+from app import metrics
 from app.locating.engine import Engine, LocateResult
 from app.locating.reports import Report
 
@@ -83,6 +84,7 @@ class Locator:
         if reports:
             await self._queue.put(reports)
             self._submitted_at.append(time.monotonic())
+            metrics.queue_depth.inc(len(reports))
 
     def start(self) -> None:
         self._task = asyncio.create_task(self._run(), name="locus-locator")
@@ -126,12 +128,15 @@ class Locator:
                 chunks.append(self._queue.get_nowait())
                 size += len(chunks[-1])
             batch = [report for chunk in chunks for report in chunk]
+            submitted_at = self._submitted_at[0] if self._submitted_at else time.monotonic()
             try:
-                await self._process(batch)
+                await self._process(batch, submitted_at=submitted_at)
             finally:
                 for _ in chunks:
                     self._queue.task_done()
                     self._submitted_at.popleft()
+                metrics.queue_depth.dec(len(batch))
+                metrics.locator_lag.set(self.lag_s)
 
     async def _recover_from_before_start(self) -> None:
         try:
@@ -158,9 +163,11 @@ class Locator:
                 return total
             total += len(batch)
             self.recovered_total += len(batch)
+            metrics.reports_recovered.inc(len(batch))
 
-    async def _process(self, batch: list[Report]) -> bool:
-        """Locate, store and publish ``batch``; False when its fixes could not be stored."""
+    async def _process(self, batch: list[Report], *, submitted_at: float | None = None) -> bool:
+        """Locate, store and publish ``batch``; False when its fixes could not be stored.
+        ``submitted_at``: when its oldest part was queued (monotonic), for the latency metric."""
         try:
             result = await asyncio.to_thread(self.engine.locate, batch)
         except asyncio.CancelledError:
@@ -177,8 +184,13 @@ class Locator:
             return False
         self.reports_total += len(batch)
         self.fixes_total += len(stored.fixes)
+        stored_at = time.monotonic()
+        _count(batch, stored)
+        if submitted_at is not None:
+            metrics.measurement_to_fix.observe(stored_at - submitted_at)
         try:
             await self._publish([f.to_dict() for f in stored.fixes], [e.to_dict() for e in stored.events])
+            metrics.fix_to_publish.observe(time.monotonic() - stored_at)
         except asyncio.CancelledError:
             raise
         except Exception:  # the fixes are stored; a broker hiccup must not stop locating
@@ -202,3 +214,15 @@ class Locator:
                 log.warning("locator resumed after %.1f s", time.monotonic() - self.stalled_since)
                 self.stalled_since = None
             return result
+
+
+def _count(batch: Sequence[Report], stored: LocateResult) -> None:
+    metrics.reports_located.inc(len(batch))
+    metrics.batch_size.observe(len(batch))
+    methods: dict[str, int] = {}
+    for fix in stored.fixes:
+        methods[fix.method] = methods.get(fix.method, 0) + 1
+    for method, n in methods.items():
+        metrics.fixes.labels(method).inc(n)
+    for reason, n in stored.unfixed.items():
+        metrics.unfixed.labels(reason).inc(n)

@@ -28,6 +28,7 @@ from urllib.parse import unquote, urlsplit
 
 import paho.mqtt.client as mqtt
 
+from app import metrics
 from app.mqtt import topics
 from app.mqtt.service import handle_message
 from app.storage.db import DatabaseUnavailable, SingletonLock
@@ -171,8 +172,15 @@ class MqttIngest:
             return  # stopping: leave it unacknowledged, the broker delivers it again
         if outcome.refusal is not None:
             self.refused += 1
+            metrics.mqtt_messages.labels("refused").inc()
+            metrics.reports_refused.labels(kind, "mqtt", metrics.refusal_reason(outcome.status)).inc()
             self.publisher.publish_refusal(site_id, outcome.refusal)
-        elif outcome.reports:
+        elif outcome.reports or outcome.duplicates:
+            metrics.mqtt_messages.labels("stored").inc()
+            metrics.reports_received.labels(kind, "mqtt").inc(len(outcome.reports))
+            if outcome.duplicates:
+                metrics.reports_duplicate.labels(kind, "mqtt").inc(outcome.duplicates)
+        if outcome.reports:
             self.stored += len(outcome.reports)
             future = asyncio.run_coroutine_threadsafe(self.services.locator.submit(outcome.reports), self.loop)
             try:

@@ -27,6 +27,7 @@ class Outcome:
     reports: list[Report]
     refusal: dict | None = None
     duplicates: int = 0
+    status: int = 202  # the HTTP status the same payload would have got
 
 
 def _identity(payload: bytes) -> tuple[str | None, int | None]:
@@ -64,5 +65,6 @@ def handle_message(services, topic: str, site_id: str, kind: str, payload: bytes
             raise
         gateway_id, seq = _identity(payload)
         errors = error.errors or [{"field": error.field, "message": error.message}]
-        return Outcome(reports=[], refusal={"topic": topic, "gateway_id": gateway_id, "seq": seq, "errors": errors})
+        return Outcome(reports=[], refusal={"topic": topic, "gateway_id": gateway_id, "seq": seq, "errors": errors},
+                       status=error.status)
     return Outcome(reports=result.reports, duplicates=result.duplicates)

@@ -311,12 +311,18 @@ class Database:
 
     def _guard(self) -> None:
         if not self.health.up:
+            from app import metrics
+
+            metrics.database_errors.labels("breaker_open").inc()
             raise DatabaseUnavailable(self.health.reason or "unreachable", retry_after_s=self.retry_after_s)
 
     def _raise_if_unreachable(self, error: BaseException) -> None:
         reason = _connection_failure(error)
         if reason is None:
             return
+        from app import metrics
+
+        metrics.database_errors.labels("timeout" if "timeout" in reason or "in time" in reason else "unreachable").inc()
         if self.dialect == "postgresql" and "statement_timeout" not in reason:
             self.health.mark_down(reason)
         raise DatabaseUnavailable(reason, retry_after_s=self.retry_after_s) from error

@@ -12,6 +12,8 @@ import asyncio
 from collections import deque
 from dataclasses import dataclass, field
 
+from app import metrics
+
 
 @dataclass(eq=False)
 class Subscription:
@@ -40,11 +42,13 @@ class Subscription:
             if len(self.fixes) > self.max_pending_fixes:
                 newest = {f["tag_id"]: f for f in self.fixes}
                 self.superseded_fixes += len(self.fixes) - len(newest)
+                metrics.stream_shed.labels("fixes_coalesced").inc(len(self.fixes) - len(newest))
                 self.fixes = list(newest.values())[-self.max_pending_fixes :]
         for event in events:
             if len(self.events) >= self.max_events:
                 self.events.popleft()
                 self.dropped_events += 1
+                metrics.stream_shed.labels("zone_events_dropped").inc()
             self.events.append(event)
         if self.fixes or self.events:
             self._ready.set()
@@ -80,10 +84,12 @@ class Hub:
                                     max_pending_fixes=self.max_pending_fixes,
                                     max_fixes_per_frame=self.max_fixes_per_frame)
         self.subscriptions.add(subscription)
+        metrics.stream_clients.set(len(self.subscriptions))
         return subscription
 
     def unsubscribe(self, subscription: Subscription) -> None:
         self.subscriptions.discard(subscription)
+        metrics.stream_clients.set(len(self.subscriptions))
 
     def publish(self, positions: list[dict], events: list[dict]) -> None:
         """Deliver one batch (call on the event loop)."""

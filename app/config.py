@@ -94,6 +94,19 @@ class Settings(BaseSettings):
         default=5000, ge=1, description="Fixes waiting for a slow websocket client before they coalesce to the newest per tag."
     )
     stream_max_fixes_per_frame: int = Field(default=500, ge=1, description="Most fixes in one websocket frame.")
+    zone_margin_m: float = Field(
+        default=0.3, ge=0.0, le=50.0,
+        description="Zone events: a tag leaves a zone only once it is this far past the zone's edge (hysteresis), "
+                    "so a tag standing in a doorway does not flip between rooms; per site in its settings.",
+    )
+    zone_dwell_s: float = Field(
+        default=1.0, ge=0.0, le=3600.0,
+        description="Zone events: a change of zone counts once the tag has stayed for this long (report time); "
+                    "per site in its settings.",
+    )
+    occupancy_stale_s: float = Field(
+        default=60.0, gt=0.0, description="Zone occupancy counts tags with a fix in the last this many seconds.",
+    )
     site_cache_recheck_s: float = Field(
         default=1.0, ge=0.0, description="How often a worker re-reads a site's version to notice others' edits."
     )
@@ -151,6 +164,18 @@ class Settings(BaseSettings):
     db_retry_after_s: int = Field(default=5, ge=1, description="Retry-After of a 503 while the database is unreachable.")
     ready_max_lag_s: float = Field(
         default=30.0, gt=0.0, description="/api/v1/ready answers 503 when the locator is further behind than this.",
+    )
+    retention_measurements_days: float = Field(
+        default=30.0, ge=0.0,
+        description="Raw UWB reports and WiFi scans stored longer ago than this are deleted (once located); 0 = kept "
+                    "for ever.",
+    )
+    retention_positions_days: float = Field(
+        default=90.0, ge=0.0, description="Fixes stored longer ago than this are deleted (each tag's latest fix stays); "
+                                          "0 = kept for ever.",
+    )
+    retention_interval_s: float = Field(
+        default=600.0, gt=0.0, description="How often the retention job runs (it deletes in small batches).",
     )
     recovery_sweep_s: float = Field(
         default=60.0, gt=0.0,

@@ -15,6 +15,7 @@ from app.locating.locator import Locator
 from app.locating.site_cache import SiteCache
 from app.positions.store import DatabaseReportStore
 from app.storage.db import Database, DatabaseUnavailable, migrate_to_head
+from app.storage.retention import RetentionPolicy, purge
 from app.streaming.bus import LocalBus, RedisBus, channel_for
 from app.streaming.hub import Hub
 from app.training.service import DatabaseSource
@@ -33,6 +34,7 @@ class Services:
     bus: LocalBus | RedisBus
     locator: Locator
     mqtt: object | None = None  # app.mqtt.bridge.MqttBridge when LOCUS_MQTT_URL is set
+    retention_task: asyncio.Task | None = None
 
     @classmethod
     def create(cls, settings: Settings) -> Services:
@@ -95,8 +97,25 @@ class Services:
         self.locator.start()
         if self.mqtt is not None:
             self.mqtt.start(asyncio.get_running_loop())
+        self.retention_task = asyncio.create_task(self._retention(), name="locus-retention")
+
+    async def _retention(self) -> None:
+        """Delete what the retention settings no longer keep, every LOCUS_RETENTION_INTERVAL_S."""
+        policy = RetentionPolicy.from_settings(self.settings)
+        while True:
+            try:
+                await asyncio.to_thread(purge, self.db, policy)
+            except asyncio.CancelledError:
+                raise
+            except DatabaseUnavailable:
+                pass  # the next round tries again
+            except Exception:
+                log.exception("retention failed; the next round tries again")
+            await asyncio.sleep(self.settings.retention_interval_s)
 
     async def stop(self) -> None:
+        if self.retention_task is not None:
+            self.retention_task.cancel()
         if self.mqtt is not None:
             await asyncio.to_thread(self.mqtt.close)
         await self.locator.stop()

@@ -67,17 +67,29 @@ class SiteRename(BaseModel):
 
 
 class SiteSettingsIn(BaseModel):
+    """The site's own settings; each left out or null is the server's."""
+
     model_config = ConfigDict(extra="forbid", strict=True)
     method: str | None = Field(default=None, max_length=32, description="Estimation method for this site; null = LOCUS_METHOD.")
     nlos_classifier: str | None = Field(
         default=None, max_length=32, description="How this site's ranges are judged LOS/NLOS; null = LOCUS_NLOS_CLASSIFIER.")
+    zone_margin_m: float | None = Field(
+        default=None, ge=0.0, le=50.0, allow_inf_nan=False,
+        description="Zone events: how far past a zone's edge a tag must be to leave it; null = LOCUS_ZONE_MARGIN_M.")
+    zone_dwell_s: float | None = Field(
+        default=None, ge=0.0, le=3600.0, allow_inf_nan=False,
+        description="Zone events: how long a tag must stay for an enter or exit to count; null = LOCUS_ZONE_DWELL_S.")
 
 
 class SiteSettingsOut(BaseModel):
     method: str | None
     nlos_classifier: str | None
+    zone_margin_m: float | None
+    zone_dwell_s: float | None
     effective_method: str
     effective_nlos_classifier: str
+    effective_zone_margin_m: float
+    effective_zone_dwell_s: float
 
 
 _ADAPTERS = {name: TypeAdapter(model) for name, (model, _) in COLLECTIONS.items()}
@@ -172,7 +184,7 @@ async def delete_site(site_id: SiteId, services: ServicesDep, principal: AdminKe
 
 
 def _defaults(services) -> dict:
-    return {"method": services.settings.method, "nlos_classifier": services.settings.nlos_classifier}
+    return {name: getattr(services.settings, name) for name in repository.SITE_SETTINGS}
 
 
 @router.get("/{site_id}/settings", response_model=SiteSettingsOut, responses=READ)
@@ -189,8 +201,8 @@ async def put_site_settings(site_id: SiteId, request: Request, services: Service
     body: SiteSettingsIn = await read_json(request, _SETTINGS)
     expected = expected_version(if_match)
     return await _edit(services, site_id, lambda s: service.put_site_settings(
-        s, site_id, method=body.method, nlos_classifier=body.nlos_classifier, methods=METHODS,
-        classifiers=NLOS_CLASSIFIERS, defaults=_defaults(services), expected_version=expected))
+        s, site_id, body.model_dump(), methods=METHODS, classifiers=NLOS_CLASSIFIERS, defaults=_defaults(services),
+        expected_version=expected))
 
 
 @router.get("/{site_id}/deployment", response_model=DeploymentDocument, responses=READ)

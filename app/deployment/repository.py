@@ -207,16 +207,22 @@ def put_floorplan(session: Session, site_id: str, floor_id: str, content_type: s
         image.content_type, image.data = content_type, data
 
 
+#: The per-site settings (each None = the server's LOCUS_<NAME>).
+SITE_SETTINGS = ("method", "nlos_classifier", "zone_margin_m", "zone_dwell_s")
+
+
 def site_settings(session: Session, site_id: str) -> dict:
-    """The site's own settings: ``method`` and ``nlos_classifier`` (None = the server's)."""
-    row = session.execute(select(SiteSettings.method, SiteSettings.nlos_classifier)
+    """The site's own settings (:data:`SITE_SETTINGS`; None = the server's)."""
+    row = session.execute(select(*(getattr(SiteSettings, name) for name in SITE_SETTINGS))
                           .where(SiteSettings.site_id == site_id)).first()
-    return {"method": row[0] if row else None, "nlos_classifier": row[1] if row else None}
+    return {name: (row[i] if row else None) for i, name in enumerate(SITE_SETTINGS)}
 
 
-def put_site_settings(session: Session, site_id: str, *, method: str | None, nlos_classifier: str | None) -> None:
+def put_site_settings(session: Session, site_id: str, values: dict) -> None:
+    """Replace the site's settings with ``values`` (every name of :data:`SITE_SETTINGS`)."""
     row = session.get(SiteSettings, site_id)
     if row is None:
-        session.add(SiteSettings(site_id=site_id, method=method, nlos_classifier=nlos_classifier))
+        session.add(SiteSettings(site_id=site_id, **values))
     else:
-        row.method, row.nlos_classifier = method, nlos_classifier
+        for name, value in values.items():
+            setattr(row, name, value)

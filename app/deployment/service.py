@@ -199,28 +199,28 @@ def attach_floorplan(session: Session, site_id: str, floor_id: str, content_type
 
 
 def _settings_view(own: dict, defaults: dict) -> dict:
-    return {**own, **{f"effective_{name}": own[name] or defaults[name] for name in own}}
+    return {**own, **{f"effective_{name}": defaults[name] if value is None else value for name, value in own.items()}}
 
 
 def site_settings(session: Session, site_id: str, *, defaults: dict) -> dict:
     """The site's settings (None = the server's) and what is in effect; ``defaults``: the
-    server's ``method`` and ``nlos_classifier``."""
+    server's value of each (``repository.SITE_SETTINGS``)."""
     require_site(session, site_id)
     return _settings_view(repository.site_settings(session, site_id), defaults)
 
 
-def put_site_settings(session: Session, site_id: str, *, method: str | None, nlos_classifier: str | None,
-                      methods: dict, classifiers: tuple[str, ...], defaults: dict,
-                      expected_version: int | None = None) -> dict:
-    """Set the site's estimation method and NLOS classifier (None: the server's
-    LOCUS_METHOD / LOCUS_NLOS_CLASSIFIER)."""
+def put_site_settings(session: Session, site_id: str, values: dict, *, methods, classifiers: tuple[str, ...],
+                      defaults: dict, expected_version: int | None = None) -> dict:
+    """Replace the site's settings (each None: the server's LOCUS_<NAME>); ``values`` holds
+    every name of ``repository.SITE_SETTINGS``, already checked for type and range."""
     check_version(session, site_id, expected_version)
     require_site(session, site_id)
+    method, classifier = values["method"], values["nlos_classifier"]
     if method is not None and method not in methods:
         raise LocusError(f"unknown method {method!r}; expected one of {sorted(methods)}", field="method")
-    if nlos_classifier is not None and nlos_classifier not in classifiers:
-        raise LocusError(f"unknown NLOS classifier {nlos_classifier!r}; expected one of {list(classifiers)}",
+    if classifier is not None and classifier not in classifiers:
+        raise LocusError(f"unknown NLOS classifier {classifier!r}; expected one of {list(classifiers)}",
                          field="nlos_classifier")
-    repository.put_site_settings(session, site_id, method=method, nlos_classifier=nlos_classifier)
+    repository.put_site_settings(session, site_id, values)
     repository.bump_version(session, site_id)
-    return _settings_view({"method": method, "nlos_classifier": nlos_classifier}, defaults)
+    return _settings_view(dict(values), defaults)

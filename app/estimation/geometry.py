@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["points_in_polygon", "count_wall_crossings", "polygon_area_m2"]
+__all__ = ["points_in_polygon", "distance_to_polygon_m", "count_wall_crossings", "polygon_area_m2"]
 
 
 def points_in_polygon(points_m: np.ndarray, polygon_m: np.ndarray) -> np.ndarray:
@@ -37,6 +37,33 @@ def points_in_polygon(points_m: np.ndarray, polygon_m: np.ndarray) -> np.ndarray
         x_cross = x1 + (y - y1) * (x2 - x1) / (y2 - y1)
     crossings = np.count_nonzero(straddles & (x < x_cross), axis=1)
     return (crossings % 2 == 1) & np.isfinite(points_m).all(axis=1)
+
+
+def distance_to_polygon_m(points_m: np.ndarray, polygon_m: np.ndarray) -> np.ndarray:
+    """How far each point lies outside a simple polygon: 0 inside, else the distance to its
+    nearest edge (m).
+
+    Parameters
+    ----------
+    points_m : (n, 2) float
+    polygon_m : (v, 2) float, v >= 3, open
+
+    Returns
+    -------
+    distance_m : (n,) float; NaN for points with NaN
+    """
+    points_m = np.atleast_2d(np.asarray(points_m, dtype=float))
+    polygon_m = np.asarray(polygon_m, dtype=float)
+    a = polygon_m[None, :, :]  # (1, v, 2) edge starts
+    b = np.roll(polygon_m, -1, axis=0)[None, :, :]
+    p = points_m[:, None, :]  # (n, 1, 2)
+    ab = b - a
+    length2 = np.maximum((ab ** 2).sum(axis=2), 1e-18)
+    t = np.clip(((p - a) * ab).sum(axis=2) / length2, 0.0, 1.0)  # (n, v): nearest point on each edge
+    nearest = a + t[..., None] * ab
+    distance = np.sqrt(((p - nearest) ** 2).sum(axis=2)).min(axis=1)
+    distance = np.where(points_in_polygon(points_m, polygon_m), 0.0, distance)
+    return np.where(np.isfinite(points_m).all(axis=1), distance, np.nan)
 
 
 def count_wall_crossings(

@@ -40,6 +40,7 @@ import numpy as np
 
 from app.estimation.contract import Estimate, RangeBatch, ScanBatch, SolveStatus
 from app.estimation.fusion import fuse_positions
+from app.estimation.geometry import distance_to_polygon_m
 from app.estimation.los_classifiers import DiagnosticsClassifier, NlosBiasModel, WindowStatisticsSvm
 from app.estimation.methods import ESTIMATORS, METHODS, NLOS_CLASSIFIERS, build
 from app.estimation.nlos import DEFAULT_POWER_THRESHOLD_DB
@@ -84,6 +85,10 @@ class EngineSettings:
     wifi_neighbors: int | None = None
     # A tag silent for this long (report time) loses its state: track, zone, WiFi memory.
     tag_idle_s: float = 600.0
+    # Zone events: leave a zone only this far past its edge; count a change once it lasted
+    # this long (report time). A site's settings may give its own.
+    zone_margin_m: float = 0.3
+    zone_dwell_s: float = 1.0
     tracker: TrackerSettings = field(default_factory=TrackerSettings)
 
     def __post_init__(self):
@@ -118,6 +123,8 @@ class EngineSettings:
             selection_tau=settings.selection_tau,
             wifi_neighbors=settings.wifi_neighbors,
             tag_idle_s=settings.tag_idle_s,
+            zone_margin_m=settings.zone_margin_m,
+            zone_dwell_s=settings.zone_dwell_s,
         )
 
 
@@ -251,8 +258,11 @@ def _ids_of(mask: np.ndarray, ids: tuple) -> np.ndarray:
 @dataclass
 class _TagState:
     last_s: float = -np.inf
+    # The zone the tag is in as its events tell it, and a change not yet long enough to count.
     zone_id: str | None = None
     floor: str | None = None
+    pending_zone: tuple[str | None, str | None] | None = None  # (zone, floor) seen since pending_since_s
+    pending_since_s: float = 0.0
     last_uwb_fix_s: float = -np.inf
     wifi_s: float = -np.inf
     wifi: tuple | None = None  # (xy, P, floor, z, quality dict) of the tag's last scan fix
@@ -746,21 +756,43 @@ class MethodEngine:
         events = result.events
         for i, fix, zone in zip(picked, fixes, zones):
             state = states[i]
-            if zone != state.zone_id:
+            if zone != state.zone_id or state.pending_zone is not None:
                 self._zone_events(state, fix, models[fix.site_id], events)
+            fix.occupied_zone_id = state.zone_id
         return result
 
     def _zone_events(self, state: _TagState, fix: Fix, model: SiteModel, events: list[ZoneEvent]) -> None:
-        if fix.zone_id == state.zone_id:
+        """Enter and exit events with hysteresis and a minimum dwell.
+
+        The tag stays in its zone while its fix lies within ``zone_margin_m`` of the zone
+        (inside, or just outside); a different zone (or none) must then hold for
+        ``zone_dwell_s`` of report time before the change counts, and its events carry the time
+        the change began. A tag walking through a doorway makes one exit and one enter; one
+        standing in it, or a fix flicking across the line, makes none."""
+        margin_m = self.settings.zone_margin_m if model.zone_margin_m is None else model.zone_margin_m
+        dwell_s = self.settings.zone_dwell_s if model.zone_dwell_s is None else model.zone_dwell_s
+        seen = (fix.zone_id, fix.floor)
+        if state.zone_id is not None and fix.zone_id != state.zone_id and fix.floor == state.floor:
+            floor = model.floors.get(state.floor)
+            polygon = floor.zone_polygon(state.zone_id) if floor is not None else None
+            if polygon is not None and distance_to_polygon_m(np.array([[fix.x_m, fix.y_m]]), polygon)[0] <= margin_m:
+                seen = (state.zone_id, state.floor)  # still within the zone's margin
+        if seen[0] == state.zone_id:
+            state.pending_zone = None
+            return
+        if state.pending_zone != seen:
+            state.pending_zone, state.pending_since_s = seen, fix.timestamp
+        if fix.timestamp - state.pending_since_s < dwell_s:
             return
         names = model.zone_names
+        since = state.pending_since_s
         if state.zone_id is not None:
             events.append(ZoneEvent(fix.tag_id, fix.site_id, state.zone_id, names.get(state.zone_id),
-                                    state.floor, "exit", fix.timestamp))
-        if fix.zone_id is not None:
-            events.append(ZoneEvent(fix.tag_id, fix.site_id, fix.zone_id, names.get(fix.zone_id),
-                                    fix.floor, "enter", fix.timestamp))
-        state.zone_id, state.floor = fix.zone_id, fix.floor
+                                    state.floor, "exit", since))
+        if seen[0] is not None:
+            events.append(ZoneEvent(fix.tag_id, fix.site_id, seen[0], names.get(seen[0]), seen[1], "enter", since))
+        state.zone_id, state.floor = seen
+        state.pending_zone = None
 
     def _evict(self) -> None:
         """Drop the state of tags silent for ``tag_idle_s`` of report time (the newest report

@@ -68,6 +68,9 @@ class Fix:
     timestamp: float
     computed_at: float
     quality: dict = field(default_factory=dict)
+    # The zone the tag is in as the zone events tell it (debounced; ``zone_id`` is where this
+    # fix lies). Not part of the §4 shape: it feeds zone occupancy.
+    occupied_zone_id: str | None = None
 
     def to_dict(self) -> dict:
         return {

@@ -79,7 +79,9 @@ class SiteCache:
         if record is None:
             return None
         model = SiteModel.from_deployment(record["deployment"], version=record["version"],
-                                          method=record["method"], nlos_classifier=record["nlos_classifier"])
+                                          method=record["method"], nlos_classifier=record["nlos_classifier"],
+                                          zone_margin_m=record.get("zone_margin_m"),
+                                          zone_dwell_s=record.get("zone_dwell_s"))
         self._models[site_id] = (model, now)
         previous = self._trained.get(site_id)
         methods = self._methods(model)

@@ -32,6 +32,12 @@ class FloorModel:
         """The first zone containing each point (zones may overlap; the first by id wins)."""
         return [None if k < 0 else self.zone_ids[k] for k in self.zone_index_of(points_m).tolist()]
 
+    def zone_polygon(self, zone_id: str) -> np.ndarray | None:
+        try:
+            return self.zone_polygons_m[self.zone_ids.index(zone_id)]
+        except ValueError:
+            return None
+
     def zone_index_of(self, points_m: np.ndarray) -> np.ndarray:
         """(n,) index into ``zone_ids`` of the first zone containing each point, -1 outside
         every zone: one polygon test per zone over the whole batch."""
@@ -60,11 +66,15 @@ class SiteModel:
     # server's LOCUS_METHOD / LOCUS_NLOS_CLASSIFIER.
     method: str | None = None
     nlos_classifier: str | None = None
+    # Zone events: the site's own hysteresis margin and minimum dwell (None: the server's).
+    zone_margin_m: float | None = None
+    zone_dwell_s: float | None = None
     trained: object | None = None
 
     @classmethod
     def from_deployment(cls, doc: Mapping, *, version: int = 1, method: str | None = None,
-                        nlos_classifier: str | None = None) -> SiteModel:
+                        nlos_classifier: str | None = None, zone_margin_m: float | None = None,
+                        zone_dwell_s: float | None = None) -> SiteModel:
         """``doc``: the deployment file's JSON form (a validated document's ``dump()``)."""
         floors: dict[str, FloorModel] = {}
         anchor_floor: dict[str, tuple[str, int]] = {}
@@ -98,6 +108,8 @@ class SiteModel:
             los_sets={z["id"]: tuple(z["los_set"]) for z in zones_all if z.get("los_set")},
             method=method,
             nlos_classifier=nlos_classifier,
+            zone_margin_m=zone_margin_m,
+            zone_dwell_s=zone_dwell_s,
         )
 
     def geometry_key(self) -> tuple:

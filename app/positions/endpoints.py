@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import json
+import time
 from typing import Annotated
 
 from fastapi import APIRouter, Path, Query, Request, Response
 from pydantic import BaseModel, Field
 
 from app.auth.dependencies import ReadKey
-from app.dependencies import SessionDep
+from app.dependencies import ServicesDep, SessionDep
 from app.deployment.schemas import ENTITY_ID_PATTERN
 from app.deployment.service import require_site
 from app.openapi import errors_for
@@ -58,6 +59,28 @@ def latest_position(tag_id: EntityPath, session: SessionDep, principal: ReadKey)
 def latest_positions(site_id: EntityPath, session: SessionDep, principal: ReadKey):
     require_site(session, site_id)
     return PositionsPage(positions=repository.latest_for_site(session, site_id))
+
+
+class ZoneOccupancy(BaseModel):
+    zone_id: str
+    name: str | None
+    floor: str
+    count: int
+    tags: list[str]
+
+
+class Occupancy(BaseModel):
+    site_id: str
+    as_of: float = Field(description="Epoch seconds the counts are for.")
+    stale_after_s: float = Field(description="Tags without a fix for this long are not counted (LOCUS_OCCUPANCY_STALE_S).")
+    zones: list[ZoneOccupancy]
+
+
+@router.get("/sites/{site_id}/occupancy", response_model=Occupancy, responses=READ)
+def zone_occupancy(site_id: EntityPath, session: SessionDep, services: ServicesDep, principal: ReadKey):
+    """How many tags are in each zone now, and which: by the zone events (with their
+    hysteresis and dwell), so the counts agree with the enter and exit events."""
+    return service.occupancy(session, site_id, stale_s=services.settings.occupancy_stale_s, now_s=time.time())
 
 
 @router.get("/positions", response_model=PositionsPage, responses={

@@ -42,13 +42,13 @@ def insert_fixes(session: Session, fixes: list[Fix], reports: list[tuple[str, in
     statement = statement.on_conflict_do_update(
         index_elements=["tag_id"],
         set_={"site_id": statement.excluded.site_id, "timestamp": statement.excluded.timestamp,
-              "fix": statement.excluded.fix},
+              "fix": statement.excluded.fix, "occupied_zone_id": statement.excluded.occupied_zone_id},
         where=statement.excluded.timestamp >= LatestPosition.timestamp,
     )
     session.execute(
         statement,
         [{"tag_id": f.tag_id, "site_id": f.site_id, "timestamp": epoch_to_datetime(f.timestamp),
-          "fix": f.to_dict()} for f in newest.values()],
+          "fix": f.to_dict(), "occupied_zone_id": f.occupied_zone_id} for f in newest.values()],
     )
 
 
@@ -88,3 +88,17 @@ def history(
         ts, row_id = after
         query = query.where(or_(Position.timestamp > ts, and_(Position.timestamp == ts, Position.id > row_id)))
     return list(session.scalars(query.order_by(Position.timestamp, Position.id).limit(limit)))
+
+
+def occupancy(session: Session, site_id: str, *, since: datetime) -> dict[str, list[str]]:
+    """Tags per zone they occupy (as the zone events tell it), of tags with a fix since ``since``."""
+    rows = session.execute(
+        select(LatestPosition.occupied_zone_id, LatestPosition.tag_id)
+        .where(LatestPosition.site_id == site_id, LatestPosition.occupied_zone_id.is_not(None),
+               LatestPosition.timestamp >= since)
+        .order_by(LatestPosition.occupied_zone_id, LatestPosition.tag_id)
+    )
+    out: dict[str, list[str]] = {}
+    for zone_id, tag_id in rows:
+        out.setdefault(zone_id, []).append(tag_id)
+    return out

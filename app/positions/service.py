@@ -105,3 +105,15 @@ def to_csv(positions: list[dict], *, with_quality: bool = False) -> str:
             row["quality"] = json.dumps(p.get("quality") or {}, separators=(",", ":"))
         writer.writerow(row)
     return out.getvalue()
+
+
+def occupancy(session: Session, site_id: str, *, stale_s: float, now_s: float) -> dict:
+    """Each zone of the site with the tags in it (by their debounced zone events), counting
+    tags with a fix in the last ``stale_s`` seconds."""
+    from app.deployment.service import export_document
+
+    doc = export_document(session, site_id)
+    inside = repository.occupancy(session, site_id, since=epoch_to_datetime(max(0.0, now_s - stale_s)))
+    zones = [{"zone_id": z.id, "name": z.name, "floor": z.floor, "count": len(inside.get(z.id, [])),
+              "tags": inside.get(z.id, [])} for z in doc.zones]
+    return {"site_id": site_id, "as_of": now_s, "stale_after_s": stale_s, "zones": zones}

@@ -76,6 +76,10 @@ class SiteSettings(Base):
     site_id: Mapped[str] = mapped_column(String(64), _site_fk(), primary_key=True)
     method: Mapped[str | None] = mapped_column(String(32))
     nlos_classifier: Mapped[str | None] = mapped_column(String(32))
+    # Zone events: how far past a zone's edge a tag must be to leave it, and how long a change
+    # must last to count (None: LOCUS_ZONE_MARGIN_M / LOCUS_ZONE_DWELL_S).
+    zone_margin_m: Mapped[float | None] = mapped_column(Float)
+    zone_dwell_s: Mapped[float | None] = mapped_column(Float)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
 
 
@@ -213,6 +217,7 @@ class UwbMeasurement(Base):
     __table_args__ = (
         UniqueConstraint("gateway_id", "seq"),
         Index("ix_uwb_measurements_tag_time", "tag_id", "timestamp"),
+        Index("ix_uwb_measurements_received", "received_at"),
         _unlocated_index("uwb_measurements"),
     )
 
@@ -232,7 +237,8 @@ class UwbMeasurement(Base):
 
 class WifiScan(Base):
     __tablename__ = "wifi_scans"
-    __table_args__ = (Index("ix_wifi_scans_tag_time", "tag_id", "timestamp"), _unlocated_index("wifi_scans"))
+    __table_args__ = (Index("ix_wifi_scans_tag_time", "tag_id", "timestamp"), Index("ix_wifi_scans_received", "received_at"),
+                      _unlocated_index("wifi_scans"))
 
     id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
     site_id: Mapped[str] = mapped_column(String(64), _site_fk())
@@ -248,6 +254,7 @@ class Position(Base):
     __table_args__ = (
         Index("ix_positions_tag_time", "tag_id", "timestamp", "id"),
         Index("ix_positions_site_time", "site_id", "timestamp", "id"),
+        Index("ix_positions_computed", "computed_at"),
     )
 
     id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
@@ -280,6 +287,8 @@ class LatestPosition(Base):
     site_id: Mapped[str] = mapped_column(String(64), _site_fk())
     timestamp: Mapped[datetime]
     fix: Mapped[dict] = mapped_column(JSON)
+    # The zone the tag is in as the zone events tell it (debounced), for occupancy.
+    occupied_zone_id: Mapped[str | None] = mapped_column(String(64))
 
 
 class ApiKey(Base):

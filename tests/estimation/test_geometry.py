@@ -31,3 +31,15 @@ def test_count_wall_crossings():
 def test_polygon_area():
     assert polygon_area_m2(SQUARE) == pytest.approx(16.0)
     assert polygon_area_m2(L_SHAPE) == pytest.approx(12.0)
+
+
+def test_distance_to_polygon():
+    from app.estimation.geometry import distance_to_polygon_m
+
+    square = np.array([[0, 0], [4, 0], [4, 4], [0, 4]], dtype=float)
+    points = np.array([[2, 2], [5, 2], [6, 7], [-1, -1], [4, 2], [np.nan, 1]])
+    got = distance_to_polygon_m(points, square)
+    np.testing.assert_allclose(got[:5], [0.0, 1.0, np.hypot(2, 3), np.sqrt(2), 0.0], atol=1e-12)
+    assert np.isnan(got[5])
+    ell = np.array([[0, 0], [4, 0], [4, 1], [1, 1], [1, 4], [0, 4]], dtype=float)  # concave: the notch is outside
+    np.testing.assert_allclose(distance_to_polygon_m(np.array([[2.0, 2.0]]), ell), [1.0])

@@ -14,13 +14,13 @@ from app.locating.training import train_site
 from tests.factories import ranges_for, rss_for, square_room_deployment
 
 
-def engine_for(doc: dict, *, method: str = "auto", fingerprints: bool = True) -> Engine:
+def engine_for(doc: dict, *, method: str = "auto", fingerprints: bool = True, **settings_) -> Engine:
     prints = []
     if fingerprints:
         for x in range(1, 10):
             for y in range(1, 10):
                 prints.append({"floor": "f0", "x_m": float(x), "y_m": float(y), "rss": rss_for(doc, x, y)})
-    settings = EngineSettings(method=method)
+    settings = EngineSettings(method=method, **settings_)
     model = site_of(doc)
     model.trained = train_site(model, prints, [], settings=settings, methods={method})
     return Engine(lambda site_id: model, settings)
@@ -82,10 +82,61 @@ def test_lss_uses_every_range_and_is_pulled_by_the_bias(doc):
 
 
 def test_zone_events_follow_the_tag(doc):
-    engine = engine_for(doc)
+    engine = engine_for(doc, zone_dwell_s=0.0)
     result = engine.locate([uwb(doc, "t", 2, 5, 1.0), uwb(doc, "t", 3, 5, 2.0), uwb(doc, "t", 8, 5, 3.0)])
     assert [(e.event, e.zone_id) for e in result.events] == [("enter", "west"), ("exit", "west"), ("enter", "east")]
     assert result.events[0].zone_name == "West half"
+    # Each fix says where it lies; occupancy follows the events.
+    assert [(f.zone_id, f.occupied_zone_id) for f in result.fixes] == [("west", "west"), ("west", "west"),
+                                                                        ("east", "east")]
+
+
+def walk_through_the_doorway(doc, *, seed: int = 4):
+    """A tag walking west -> east -> west through the doorway between the two halves at 1 m/s,
+    10 fixes a second with 8 cm of position noise, pausing 3 s on the line itself (x = 5):
+    two real zone changes, and dozens of flicks across the line."""
+    rng = np.random.default_rng(seed)
+    path = [(2.0 + 0.1 * k, 5.0) for k in range(30)]  # to the doorway
+    path += [(5.0, 5.0)] * 30  # standing in it
+    path += [(5.0 + 0.1 * k, 5.0) for k in range(1, 31)]  # into the east half
+    path += [(8.0 - 0.1 * k, 5.0) for k in range(1, 51)]  # back west
+    reports = []
+    for k, (x, y) in enumerate(path):
+        dx, dy = rng.normal(0.0, 0.08, 2)
+        reports.append(uwb(doc, "walker", x + dx, y + dy, 100.0 + 0.1 * k))
+    return reports
+
+
+def test_zone_events_have_hysteresis_and_a_minimum_dwell(doc):
+    """Exactly one exit and one enter per real change, whatever the doorway does."""
+    reports = walk_through_the_doorway(doc)
+    events = engine_for(doc, method="uwb", fingerprints=False).locate(reports).events
+    assert [(e.event, e.zone_id) for e in events] == [
+        ("enter", "west"), ("exit", "west"), ("enter", "east"), ("exit", "east"), ("enter", "west")]
+    # The change is dated when it began, not when it was confirmed.
+    crossing = next(e for e in events if e.event == "enter" and e.zone_id == "east")
+    assert 102.9 <= crossing.timestamp <= 106.5
+    # Without them the same walk chatters: the test would catch a regression.
+    raw = engine_for(doc, method="uwb", fingerprints=False, zone_margin_m=0.0, zone_dwell_s=0.0).locate(reports)
+    assert len(raw.events) > 15
+
+
+def test_a_short_excursion_makes_no_events(doc):
+    engine = engine_for(doc, method="uwb", fingerprints=False, zone_dwell_s=1.0, zone_margin_m=0.0)
+    reports = [uwb(doc, "t", 2, 5, t) for t in (1.0, 1.5, 2.0, 2.5)]
+    reports += [uwb(doc, "t", 8, 5, t) for t in (3.0, 3.4)]  # 0.4 s in the east half
+    reports += [uwb(doc, "t", 2, 5, t) for t in (3.8, 4.5, 5.5)]
+    events = engine.locate(reports).events
+    assert [(e.event, e.zone_id) for e in events] == [("enter", "west")]
+
+
+def test_a_site_may_set_its_own_margin_and_dwell(doc):
+    model = site_of(doc)
+    model.zone_dwell_s, model.zone_margin_m = 0.0, 0.0
+    model.trained = train_site(model, [], [], settings=EngineSettings(method="uwb"), methods={"uwb"})
+    engine = Engine(lambda site_id: model, EngineSettings(method="uwb", zone_dwell_s=5.0))
+    result = engine.locate([uwb(doc, "t", 2, 5, 1.0), uwb(doc, "t", 8, 5, 1.1)])
+    assert [(e.event, e.zone_id) for e in result.events] == [("enter", "west"), ("exit", "west"), ("enter", "east")]
 
 
 def test_reports_are_solved_on_the_floor_of_their_anchors():

@@ -102,10 +102,16 @@ def test_sigkill_during_ingestion_loses_no_fix_and_doubles_none(fresh_database_u
         time.sleep(1.5)
         poster.stop.set()
         poster.join(timeout=30)
-        # The last unanswered batches: a gateway keeps trying until it gets its 202.
-        with httpx.Client(base_url=server.base_url, timeout=10) as client:
+        # The last unanswered batches: a gateway keeps trying until it gets its 202 (a 503 while
+        # the restarted server catches up says to come back shortly).
+        with httpx.Client(base_url=server.base_url, timeout=30) as client:
             for body in poster.unanswered:
-                assert poster.post(client, body)
+                for attempt in range(30):
+                    if poster.post(client, body):
+                        break
+                    time.sleep(1.0)
+                else:
+                    raise AssertionError(f"a batch was refused 30 times: {server.log[-3000:]}")
         engine = create_engine(fresh_database_url)
         wait_until_all_located(engine)
     finally:

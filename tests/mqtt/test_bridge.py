@@ -45,6 +45,7 @@ def test_reports_over_mqtt_are_stored_located_and_published(mqtt_server, listene
     c = httpx.Client(base_url=live.base_url, headers=live.headers, timeout=10)
     doc = square_room_deployment(site_id)
     assert c.put(f"/api/v1/sites/{site_id}/deployment", json=doc).status_code == 200
+    assert c.put(f"/api/v1/sites/{site_id}/settings", json={"zone_dwell_s": 0.0}).status_code == 200  # one fix counts
     tag = f"{site_id}-t1"
     listener.subscribe(f"{prefix}/{site_id}/positions/#", f"{prefix}/{site_id}/zones/#", f"{prefix}/{site_id}/errors")
 

@@ -70,3 +70,26 @@ def test_quality_on_request(client, live_server, site_id):
     assert len(cov) == 2 and cov[0][1] == cov[1][0] and cov[0][0] > 0
     assert abs((cov[0][0] + cov[1][1]) ** 0.5 - rich["accuracy_m"]) < 1e-3  # accuracy_m is its DRMS
     assert q["gdop"] > 0 and q["tracked"] is True
+
+
+def test_zone_occupancy_follows_the_zone_events(client, live_server, site_id):
+    import time
+
+    from tests.conftest import drain
+    from tests.factories import uwb_report
+
+    doc = square_room_deployment(site_id, tag_ids=(f"{site_id}-a", f"{site_id}-b", f"{site_id}-old"))
+    assert client.put(f"/api/v1/sites/{site_id}/deployment", json=doc).status_code == 200
+    now = time.time()
+    body = [uwb_report(doc, f"{site_id}-a", 2.0, 5.0, timestamp=now - 2 + 0.5 * k) for k in range(4)]
+    body += [uwb_report(doc, f"{site_id}-b", 8.0, 5.0, timestamp=now - 2 + 0.5 * k) for k in range(4)]
+    body += [uwb_report(doc, f"{site_id}-b", 8.0, 5.0, timestamp=now - 2 + 0.5 * k) for k in range(4, 5)]
+    body += [uwb_report(doc, f"{site_id}-old", 2.0, 5.0, timestamp=now - 3600 + k) for k in range(3)]
+    assert client.post("/api/v1/measurements/uwb", json=sorted(body, key=lambda r: r["timestamp"])).status_code == 202
+    drain(live_server)
+    occupancy = client.get(f"/api/v1/sites/{site_id}/occupancy").json()
+    zones = {z["zone_id"]: (z["count"], z["tags"]) for z in occupancy["zones"]}
+    assert zones == {"west": (1, [f"{site_id}-a"]), "east": (1, [f"{site_id}-b"])}  # the hour-old tag is not counted
+    assert client.get("/api/v1/sites/no-such-site/occupancy").status_code == 404
+    bad = client.put(f"/api/v1/sites/{site_id}/settings", json={"zone_dwell_s": -1})
+    assert bad.status_code == 422 and bad.json()["errors"][0]["field"] == "zone_dwell_s"

@@ -61,13 +61,14 @@ def test_zone_events_and_tag_filter(client, live_server, site_id):
     tag = f"{site_id}-z"
     with connect(f"{live_server.ws_url}/api/v1/stream?tag_id={tag}&token={live_server.admin_key}") as ws:
         ws.recv(timeout=5)
-        body = [uwb_report(doc, f"{site_id}-other", 8.0, 8.0, timestamp=1.0),
-                uwb_report(doc, tag, 2.0, 5.0, timestamp=1.0),
-                uwb_report(doc, tag, 8.0, 5.0, timestamp=2.0)]
+        # A zone change counts once it lasted LOCUS_ZONE_DWELL_S (1 s): three fixes in each room.
+        body = [uwb_report(doc, f"{site_id}-other", 8.0, 8.0, timestamp=1.0)]
+        body += [uwb_report(doc, tag, 2.0, 5.0, timestamp=t) for t in (1.0, 1.5, 2.5)]
+        body += [uwb_report(doc, tag, 8.0, 5.0, timestamp=t) for t in (3.0, 3.5, 4.5)]
         client.post("/api/v1/measurements/uwb", json=body)
         frames = receive_until(ws, lambda fs: sum(f["type"] == "zone_event" for f in fs) >= 3)
-        events = [(f["event"], f["zone_id"]) for f in frames if f["type"] == "zone_event"]
-        assert events == [("enter", "west"), ("exit", "west"), ("enter", "east")]
+        events = [(f["event"], f["zone_id"], f["timestamp"]) for f in frames if f["type"] == "zone_event"]
+        assert events == [("enter", "west", 1.0), ("exit", "west", 3.0), ("enter", "east", 3.0)]
         assert {p["tag_id"] for p in positions_of(frames)} == {tag}
 
 

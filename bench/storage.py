@@ -4,9 +4,9 @@ Posts --reports UWB reports (4 ranges with rx/fp powers, as a DW1000 gateway sen
 real server in arrays of 200, waits until each has its fix, and measures the database's size
 before and after: bytes per report, the report and its fix with their indexes. Then deletes
 every located report and fix (retention with a cutoff of now; on PostgreSQL a VACUUM, as
-autovacuum would run) and posts the same number again: the growth of that second round is
-what a database under retention grows by once it holds the retained window (freed pages are
-reused). Prints a JSON list, one object per dialect.
+autovacuum would run) and posts the same number again, twice: how much more the database
+takes after those two rounds than after the first is what it grows by under retention once it
+holds the retained window (freed pages are reused). Prints a JSON list, one object per dialect.
 
     python bench/storage.py --json [--database-url postgresql+psycopg://...] [--reports 20000]
 """
@@ -89,19 +89,21 @@ def measure(database_url: str | None, n: int) -> dict:
 
         db = Database(server.database_url)
         policy = RetentionPolicy(measurements_days=1e-9, positions_days=1e-9)
-        # Two rounds of deleting and refilling: the second shows the steady state.
-        for round_ in (1, 2):
+        # Rounds of deleting the retained window and refilling it: under retention the size
+        # with a window's worth of data stays where the first window left it.
+        rounds = 3
+        for round_ in range(1, rounds):
             purge(db, policy, now=datetime.now(timezone.utc) + timedelta(seconds=1))
             vacuum(engine)
-            purged = size_bytes(engine)
             post_round(server, doc, n, round_ * n)
             wait_located(engine, n)
-            second = size_bytes(engine)
+        last = size_bytes(engine)
         db.dispose()
         engine.dispose()
     per_report = (first - empty) / n
     return {"database": server.database_url.split(":")[0].split("+")[0], "reports": n,
-            "bytes_per_report": round(per_report), "bytes_per_report_after_retention": round((second - purged) / n),
+            "bytes_per_report": round(per_report),
+            "bytes_per_report_after_retention": round((last - first) / ((rounds - 1) * n)),
             "gb_per_day_at_200_reports_per_s": round(per_report * 200 * 86400 / 1e9, 2)}
 
 

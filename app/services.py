@@ -10,12 +10,14 @@ from app import metrics
 from app.auth import repository as keys_repository
 from app.auth.service import KeyStore
 from app.config import Settings
+from app.ingestion.service import Ingestion
 from app.locating.engine import Engine, EngineSettings
 from app.locating.locator import Locator
 from app.locating.site_cache import SiteCache
 from app.positions.store import DatabaseReportStore
 from app.storage.db import Database, DatabaseUnavailable, migrate_to_head
 from app.storage.retention import RetentionPolicy, purge
+from app.storage.writer import GroupWriter
 from app.streaming.bus import LocalBus, RedisBus, channel_for
 from app.streaming.hub import Hub
 from app.training.service import DatabaseSource
@@ -33,6 +35,8 @@ class Services:
     hub: Hub
     bus: LocalBus | RedisBus
     locator: Locator
+    ingestion: Ingestion
+    writer: GroupWriter
     mqtt: object | None = None  # app.mqtt.bridge.MqttBridge when LOCUS_MQTT_URL is set
     retention_task: asyncio.Task | None = None
 
@@ -41,6 +45,7 @@ class Services:
         db = Database(settings.database_url, connect_timeout_s=settings.db_connect_timeout_s,
                       statement_timeout_s=settings.db_statement_timeout_s, retry_after_s=settings.db_retry_after_s)
         migrate_to_head(db.engine)
+        writer = GroupWriter(db)  # one writer thread: reports and fixes commit together
         # One EngineSettings for the engine and the survey models it trains: every setting reaches both.
         engine_settings = EngineSettings.from_settings(settings)
         sites = SiteCache(DatabaseSource(db), settings=engine_settings, recheck_s=settings.site_cache_recheck_s,
@@ -60,14 +65,15 @@ class Services:
 
         locator = Locator(
             Engine(sites.get, engine_settings),
-            reports=DatabaseReportStore(db, sites.get),
+            reports=DatabaseReportStore(db, sites.get, writer),
             publish=publish,
             batch_max=settings.locate_batch_max,
             sweep_s=settings.recovery_sweep_s,
             unavailable=(DatabaseUnavailable,),
         )
         services = cls(settings=settings, db=db, keys=KeyStore(db, cache_s=settings.key_cache_s), sites=sites,
-                       hub=hub, bus=bus, locator=locator)
+                       hub=hub, bus=bus, locator=locator, ingestion=Ingestion(db, sites.get, settings, writer),
+                       writer=writer)
         if settings.mqtt_url:
             from app.mqtt.bridge import MqttBridge
 
@@ -119,6 +125,7 @@ class Services:
         if self.mqtt is not None:
             await asyncio.to_thread(self.mqtt.close)
         await self.locator.stop()
+        self.writer.close()
         self.sites.close()
         await self.bus.close()
         self.keys.close()

@@ -19,14 +19,14 @@ router = APIRouter(prefix="/api/v1/measurements", tags=["ingestion"])
 ANSWERS = errors_for(400, 401, 403, 413, 415, 422, 503)
 
 
-async def _ingest(request: Request, services: ServicesDep, principal, model, ingest, kind: str) -> JSONResponse:
+async def _ingest(request: Request, services: ServicesDep, principal, model, kind: str) -> JSONResponse:
     settings = services.settings
+    ingest = services.ingestion.uwb if kind == "uwb" else services.ingestion.wifi
 
     def store() -> service.IngestResult:
         # Parsing and validating thousands of reports is CPU work: off the event loop too.
         items, many = service.parse_reports(body, model, max_reports=settings.max_reports_per_request)
-        with services.db.unit_of_work() as session:
-            return ingest(session, items, services.sites.get, settings, many=many, principal=principal)
+        return ingest(items, many=many, principal=principal)
 
     try:
         require_media_type(request)
@@ -48,11 +48,11 @@ async def _ingest(request: Request, services: ServicesDep, principal, model, ing
 async def post_uwb(request: Request, services: ServicesDep, principal: IngestKey):
     """UWB ranging reports: ``ranges`` with optional diagnostics, or a FAUL ``distances_m``
     vector. Stored before the 202; a repeated (gateway_id, seq) is accepted once."""
-    return await _ingest(request, services, principal, UwbReportIn, service.ingest_uwb, "uwb")
+    return await _ingest(request, services, principal, UwbReportIn, "uwb")
 
 
 @router.post("/wifi", status_code=202, response_model=Accepted, responses=ANSWERS,
              openapi_extra=body_of(WifiScanIn, array=True))
 async def post_wifi(request: Request, services: ServicesDep, principal: IngestKey):
     """WiFi scans. APs the deployment does not list are ignored and counted in ``ignored_aps``."""
-    return await _ingest(request, services, principal, WifiScanIn, service.ingest_wifi, "wifi")
+    return await _ingest(request, services, principal, WifiScanIn, "wifi")

@@ -1,37 +1,40 @@
-"""Every write of raw measurements, deduplicated on (gateway_id, seq) by the database."""
+"""Every write of raw measurements, deduplicated on (gateway_id, seq) by the database.
+
+Core statements on a Connection (the ingestion writer's hot path: no ORM unit of work)."""
 
 from __future__ import annotations
 
-from sqlalchemy import select
+from sqlalchemy import Connection, select
 from sqlalchemy.dialects import postgresql, sqlite
-from sqlalchemy.orm import Session
 
 from app.storage.models import Tag, UwbMeasurement, WifiScan
 
+UWB, WIFI, TAGS = UwbMeasurement.__table__, WifiScan.__table__, Tag.__table__
 
-def _insert(session: Session, model):
-    dialect = session.get_bind().dialect.name
+
+def _insert(connection: Connection, table):
+    dialect = connection.dialect.name
     if dialect == "postgresql":
-        return postgresql.insert(model)
+        return postgresql.insert(table)
     if dialect == "sqlite":
-        return sqlite.insert(model)
+        return sqlite.insert(table)
     raise RuntimeError(f"unsupported database dialect {dialect!r}")
 
 
-def tag_sites(session: Session, tag_ids: set[str]) -> dict[str, str]:
+def tag_sites(connection: Connection, tag_ids: set[str]) -> dict[str, str]:
     if not tag_ids:
         return {}
-    return dict(session.execute(select(Tag.id, Tag.site_id).where(Tag.id.in_(tag_ids))).all())
+    return dict(connection.execute(select(TAGS.c.id, TAGS.c.site_id).where(TAGS.c.id.in_(tag_ids))).all())
 
 
-def register_tags(session: Session, tags: dict[str, str]) -> None:
+def register_tags(connection: Connection, tags: dict[str, str]) -> None:
     """Insert tag -> site pairs that do not exist yet (a concurrent insert wins quietly)."""
     if tags:
-        statement = _insert(session, Tag).on_conflict_do_nothing(index_elements=["id"])
-        session.execute(statement, [{"id": t, "site_id": s} for t, s in tags.items()])
+        statement = _insert(connection, TAGS).on_conflict_do_nothing(index_elements=["id"])
+        connection.execute(statement, [{"id": t, "site_id": s} for t, s in tags.items()])
 
 
-def insert_uwb(session: Session, rows: list[dict]) -> list[int | None]:
+def insert_uwb(connection: Connection, rows: list[dict]) -> list[int | None]:
     """Store reports; returns each row's new id, None for a repeated (gateway_id, seq)."""
     if not rows:
         return []
@@ -39,26 +42,26 @@ def insert_uwb(session: Session, rows: list[dict]) -> list[int | None]:
     keyed = [i for i, r in enumerate(rows) if r["gateway_id"] is not None and r["seq"] is not None]
     plain = [i for i, r in enumerate(rows) if r["gateway_id"] is None or r["seq"] is None]
     if plain:
-        statement = _insert(session, UwbMeasurement).returning(UwbMeasurement.id, sort_by_parameter_order=True)
-        for i, new_id in zip(plain, session.scalars(statement, [rows[i] for i in plain])):
+        statement = _insert(connection, UWB).returning(UWB.c.id, sort_by_parameter_order=True)
+        for i, new_id in zip(plain, connection.execute(statement, [rows[i] for i in plain]).scalars()):
             ids[i] = new_id
     if keyed:
         statement = (
-            _insert(session, UwbMeasurement)
+            _insert(connection, UWB)
             .on_conflict_do_nothing(index_elements=["gateway_id", "seq"])
-            .returning(UwbMeasurement.id, UwbMeasurement.gateway_id, UwbMeasurement.seq)
+            .returning(UWB.c.id, UWB.c.gateway_id, UWB.c.seq)
         )
         where = {(rows[i]["gateway_id"], rows[i]["seq"]): i for i in keyed}
         # One statement per chunk keeps RETURNING rows and parameters in one round trip.
         for start in range(0, len(keyed), 500):
             chunk = [rows[i] for i in keyed[start : start + 500]]
-            for new_id, gateway_id, seq in session.execute(statement.values(chunk)).all():
+            for new_id, gateway_id, seq in connection.execute(statement.values(chunk)).all():
                 ids[where[(gateway_id, seq)]] = new_id
     return ids
 
 
-def insert_wifi(session: Session, rows: list[dict]) -> list[int]:
+def insert_wifi(connection: Connection, rows: list[dict]) -> list[int]:
     if not rows:
         return []
-    statement = _insert(session, WifiScan).returning(WifiScan.id, sort_by_parameter_order=True)
-    return list(session.scalars(statement, rows))
+    statement = _insert(connection, WIFI).returning(WIFI.c.id, sort_by_parameter_order=True)
+    return list(connection.execute(statement, rows).scalars())

@@ -1,19 +1,22 @@
 """Ingestion: validate a whole request against the deployment, then store it at once.
 
-Nothing of a request is stored unless every report in it is valid; the caller's unit of work
-commits. The reports come back in the engine's plain form, each with the id it was stored
-under, for the locator. The engine form is built from the stored row (:func:`uwb_report_from_row`),
-so a report located after a restart is exactly the report located live.
+Nothing of a request is stored unless every report in it is valid. Validation runs in the
+request's thread against the cached site model and tag registry (:class:`TagSites`); the
+writes go to the :class:`~app.storage.writer.GroupWriter`, which commits concurrent requests
+(and the locator's fixes) together. The reports come back in the engine's plain form, each with the id it was
+stored under, for the locator. The engine form is built from the stored row
+(:func:`uwb_report_from_row`), so a report located after a restart is exactly the report
+located live.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
 from pydantic import BaseModel, TypeAdapter
-from sqlalchemy.orm import Session
 
 from app.auth.service import OPEN, Principal
 from app.bodies import parse_json
@@ -59,8 +62,50 @@ def _where(i: int, many: bool, field: str) -> str:
     return f"[{i}].{field}" if many else field
 
 
+class TagSites:
+    """Which site each tag is registered on, cached per process.
+
+    A tag stays on the site it was registered on, so the answer hardly ever changes; an entry
+    is trusted while its site's model has the version it was cached under (any deployment edit,
+    such as deleting the tag, bumps it). Misses are read in one query. Bounded: past
+    ``max_entries`` the cache starts over."""
+
+    def __init__(self, db, site_models: SiteModels, *, max_entries: int = 200_000):
+        self._db = db
+        self._site_models = site_models
+        self._max_entries = max_entries
+        self._cache: dict[str, tuple[str, int]] = {}
+        self._lock = threading.Lock()
+
+    def lookup(self, tag_ids: set[str]) -> dict[str, str]:
+        known: dict[str, str] = {}
+        missing = set()
+        for tag_id in tag_ids:
+            entry = self._cache.get(tag_id)
+            model = self._site_models(entry[0]) if entry is not None else None
+            if model is not None and model.version == entry[1]:
+                known[tag_id] = entry[0]
+            else:
+                missing.add(tag_id)
+        if missing:
+            with self._db.transaction() as connection:
+                found = repository.tag_sites(connection, missing)
+            self.remember(found)
+            known.update(found)
+        return known
+
+    def remember(self, tags: dict[str, str]) -> None:
+        with self._lock:
+            if len(self._cache) + len(tags) > self._max_entries:
+                self._cache.clear()
+            for tag_id, site_id in tags.items():
+                model = self._site_models(site_id)
+                if model is not None:
+                    self._cache[tag_id] = (site_id, model.version)
+
+
 def resolve_sites(
-    session: Session,
+    known: dict[str, str],
     items: list,
     site_models: SiteModels,
     settings: Settings,
@@ -68,10 +113,8 @@ def resolve_sites(
     many: bool,
     principal: Principal = OPEN,
 ) -> tuple[list[SiteModel | None], dict[str, str], list[dict]]:
-    """The site of each report (given, or implied by its tag), tags to register, errors.
-
-    A key bound to one site may post for that site only (403)."""
-    known = repository.tag_sites(session, {item.tag_id for item in items})
+    """The site of each report (given, or implied by its tag as ``known`` says), tags to
+    register, errors. A key bound to one site may post for that site only (403)."""
     new_tags: dict[str, str] = {}
     models: list[SiteModel | None] = []
     errors: list[dict] = []
@@ -210,38 +253,58 @@ def wifi_reports(
     return rows, reports, ignored
 
 
-def ingest_uwb(session: Session, items: list[UwbReportIn], site_models: SiteModels, settings: Settings, *,
-               many: bool, principal: Principal = OPEN) -> IngestResult:
-    models, new_tags, errors = resolve_sites(session, items, site_models, settings, many=many, principal=principal)
-    rows, reports, report_errors = uwb_reports(items, models, settings, many=many, now_s=time.time())
-    errors += report_errors
-    if errors:
-        raise LocusError.from_errors(errors)
+class Ingestion:
+    """A request's reports validated and stored: ``uwb`` and ``wifi`` (from HTTP and MQTT)."""
 
-    # A repeat of (gateway_id, seq) inside this request counts as a duplicate too.
-    unique_rows, unique_reports, seen_keys = [], [], set()
-    for row, report in zip(rows, reports):
-        key = (row["gateway_id"], row["seq"])
-        if row["gateway_id"] is not None and row["seq"] is not None:
-            if key in seen_keys:
-                continue
-            seen_keys.add(key)
-        unique_rows.append(row)
-        unique_reports.append(report)
-    repository.register_tags(session, new_tags)
-    ids = repository.insert_uwb(session, unique_rows)
-    stored = [report.with_id(report_id) for report, report_id in zip(unique_reports, ids) if report_id is not None]
-    return IngestResult(accepted=len(stored), duplicates=len(items) - len(stored), ignored_aps=0, reports=stored)
+    def __init__(self, db, site_models: SiteModels, settings: Settings, writer):
+        """``writer``: the process's :class:`~app.storage.writer.GroupWriter`."""
+        self.site_models = site_models
+        self.settings = settings
+        self.tags = TagSites(db, site_models)
+        self.writer = writer
 
+    def _store(self, table: str, rows: list[dict], new_tags: dict[str, str]) -> list[int | None]:
+        if not rows and not new_tags:
+            return []
 
-def ingest_wifi(session: Session, items: list[WifiScanIn], site_models: SiteModels, settings: Settings, *,
-                many: bool, principal: Principal = OPEN) -> IngestResult:
-    models, new_tags, errors = resolve_sites(session, items, site_models, settings, many=many, principal=principal)
-    if errors:
-        raise LocusError.from_errors(errors)
-    rows, reports, ignored = wifi_reports(items, models, now_s=time.time(), max_aps=settings.max_aps_per_scan,
-                                          many=many)
-    repository.register_tags(session, new_tags)
-    ids = repository.insert_wifi(session, rows)
-    stored = [report.with_id(report_id) for report, report_id in zip(reports, ids)]
-    return IngestResult(accepted=len(rows), duplicates=0, ignored_aps=ignored, reports=stored)
+        def apply(connection) -> list[int | None]:
+            repository.register_tags(connection, new_tags)
+            return (repository.insert_uwb if table == "uwb" else repository.insert_wifi)(connection, rows)
+
+        return self.writer.write(apply, size=len(rows))
+
+    def _sites(self, items: list, *, many: bool, principal: Principal):
+        known = self.tags.lookup({item.tag_id for item in items})
+        return resolve_sites(known, items, self.site_models, self.settings, many=many, principal=principal)
+
+    def uwb(self, items: list[UwbReportIn], *, many: bool, principal: Principal = OPEN) -> IngestResult:
+        models, new_tags, errors = self._sites(items, many=many, principal=principal)
+        rows, reports, report_errors = uwb_reports(items, models, self.settings, many=many, now_s=time.time())
+        errors += report_errors
+        if errors:
+            raise LocusError.from_errors(errors)
+        # A repeat of (gateway_id, seq) inside this request counts as a duplicate too.
+        unique_rows, unique_reports, seen_keys = [], [], set()
+        for row, report in zip(rows, reports):
+            key = (row["gateway_id"], row["seq"])
+            if row["gateway_id"] is not None and row["seq"] is not None:
+                if key in seen_keys:
+                    continue
+                seen_keys.add(key)
+            unique_rows.append(row)
+            unique_reports.append(report)
+        ids = self._store("uwb", unique_rows, new_tags)
+        self.tags.remember(new_tags)
+        stored = [report.with_id(report_id) for report, report_id in zip(unique_reports, ids) if report_id is not None]
+        return IngestResult(accepted=len(stored), duplicates=len(items) - len(stored), ignored_aps=0, reports=stored)
+
+    def wifi(self, items: list[WifiScanIn], *, many: bool, principal: Principal = OPEN) -> IngestResult:
+        models, new_tags, errors = self._sites(items, many=many, principal=principal)
+        if errors:
+            raise LocusError.from_errors(errors)
+        rows, reports, ignored = wifi_reports(items, models, now_s=time.time(), max_aps=self.settings.max_aps_per_scan,
+                                              many=many)
+        ids = self._store("wifi", rows, new_tags)
+        self.tags.remember(new_tags)
+        stored = [report.with_id(report_id) for report, report_id in zip(reports, ids)]
+        return IngestResult(accepted=len(rows), duplicates=0, ignored_aps=ignored, reports=stored)

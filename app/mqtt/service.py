@@ -16,7 +16,7 @@ from app.ingestion import service as ingestion
 from app.ingestion.schemas import UwbReportIn, WifiScanIn
 from app.locating.reports import Report
 
-MODELS = {"uwb": (UwbReportIn, ingestion.ingest_uwb), "wifi": (WifiScanIn, ingestion.ingest_wifi)}
+MODELS = {"uwb": UwbReportIn, "wifi": WifiScanIn}
 
 
 @dataclass
@@ -48,7 +48,8 @@ def handle_message(services, topic: str, site_id: str, kind: str, payload: bytes
     """Validate and store one message's reports (all or none). Raises ``DatabaseUnavailable``
     when the database cannot take them: the message is then not acknowledged, and comes again."""
     settings = services.settings
-    model, ingest = MODELS[kind]
+    model = MODELS[kind]
+    ingest = services.ingestion.uwb if kind == "uwb" else services.ingestion.wifi
     try:
         if len(payload) > settings.max_body_bytes:
             raise LocusError(f"payload of {len(payload)} bytes exceeds LOCUS_MAX_BODY_BYTES={settings.max_body_bytes}",
@@ -58,8 +59,7 @@ def handle_message(services, topic: str, site_id: str, kind: str, payload: bytes
             if item.site_id is None:
                 item.site_id = site_id
         principal = Principal(name=topic, scope="ingest", site_id=site_id, kind="topic")
-        with services.db.unit_of_work() as session:
-            result = ingest(session, items, services.sites.get, settings, many=many, principal=principal)
+        result = ingest(items, many=many, principal=principal)
     except LocusError as error:
         if error.status == 503:
             raise

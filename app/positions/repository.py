@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from datetime import datetime
 
-from sqlalchemy import and_, or_, select
+from sqlalchemy import Connection, and_, or_, select
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
@@ -13,13 +13,14 @@ from app.storage.models import LatestPosition, Position
 from app.storage.types import epoch_to_datetime
 
 
-def insert_fixes(session: Session, fixes: list[Fix], reports: list[tuple[str, int] | None] | None = None) -> None:
+def insert_fixes(connection: Connection, fixes: list[Fix], reports: list[tuple[str, int] | None] | None = None) -> None:
     """Append ``fixes`` to the history and move each tag's latest fix forward (never back).
-    ``reports``: each fix's report as (kind, id), parallel to ``fixes``."""
+    ``reports``: each fix's report as (kind, id), parallel to ``fixes``. On a Core connection
+    (the locator's hot path)."""
     if not fixes:
         return
     reports = reports or [None] * len(fixes)
-    session.execute(
+    connection.execute(
         Position.__table__.insert(),
         [
             {
@@ -37,7 +38,7 @@ def insert_fixes(session: Session, fixes: list[Fix], reports: list[tuple[str, in
     for f in fixes:
         if f.tag_id not in newest or f.timestamp >= newest[f.tag_id].timestamp:
             newest[f.tag_id] = f
-    insert = postgresql.insert if session.get_bind().dialect.name == "postgresql" else sqlite.insert
+    insert = postgresql.insert if connection.dialect.name == "postgresql" else sqlite.insert
     statement = insert(LatestPosition)
     statement = statement.on_conflict_do_update(
         index_elements=["tag_id"],
@@ -45,7 +46,7 @@ def insert_fixes(session: Session, fixes: list[Fix], reports: list[tuple[str, in
               "fix": statement.excluded.fix, "occupied_zone_id": statement.excluded.occupied_zone_id},
         where=statement.excluded.timestamp >= LatestPosition.timestamp,
     )
-    session.execute(
+    connection.execute(
         statement,
         [{"tag_id": f.tag_id, "site_id": f.site_id, "timestamp": epoch_to_datetime(f.timestamp),
           "fix": f.to_dict(), "occupied_zone_id": f.occupied_zone_id} for f in newest.values()],

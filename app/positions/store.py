@@ -14,6 +14,7 @@ from app.locating.reports import Report
 from app.locating.site_model import SiteModel
 from app.positions import repository
 from app.storage.db import Database
+from app.storage.writer import GroupWriter
 from app.storage.models import UwbMeasurement, WifiScan
 
 TABLES = {"uwb": UwbMeasurement, "wifi": WifiScan}
@@ -26,37 +27,41 @@ _COLUMNS = {
 
 
 class DatabaseReportStore:
-    def __init__(self, db: Database, site_models: Callable[[str], SiteModel | None]):
+    def __init__(self, db: Database, site_models: Callable[[str], SiteModel | None], writer: GroupWriter):
+        """``writer``: the process's group writer (fixes commit together with new reports)."""
         self._db = db
         self._site_models = site_models
+        self._writer = writer
 
     def store(self, batch: Sequence[Report], result: LocateResult) -> LocateResult:
+        return self._writer.write(lambda connection: self._store(connection, batch, result), size=len(batch))
+
+    def _store(self, connection, batch: Sequence[Report], result: LocateResult) -> LocateResult:
         now = datetime.now(timezone.utc)
-        with self._db.unit_of_work() as session:
-            claimed: dict[str, set[int]] = {}
-            for kind, table in TABLES.items():
-                ids = [r.id for r in batch if r.kind == kind and r.id is not None]
-                claimed[kind] = set()
-                for start in range(0, len(ids), 1000):
-                    chunk = ids[start : start + 1000]
-                    claimed[kind].update(session.scalars(
-                        update(table).where(table.id.in_(chunk), table.located_at.is_(None))
-                        .values(located_at=now).returning(table.id)))
-            kept = LocateResult(unfixed=dict(result.unfixed), reasons=list(result.reasons))
-            refs: list[tuple[str, int] | None] = []
-            dropped: set[tuple[str, float]] = set()
-            for fix, index in zip(result.fixes, result.report_indices):
-                report = batch[index]
-                if report.id is not None:
-                    if report.id not in claimed[report.kind]:
-                        dropped.add((fix.tag_id, fix.timestamp))  # located elsewhere, or twice here
-                        continue
-                    claimed[report.kind].discard(report.id)  # a second fix for it is a duplicate
-                kept.fixes.append(fix)
-                kept.report_indices.append(index)
-                refs.append((report.kind, report.id) if report.id is not None else None)
-            kept.events = [e for e in result.events if (e.tag_id, e.timestamp) not in dropped]
-            repository.insert_fixes(session, kept.fixes, refs)
+        claimed: dict[str, set[int]] = {}
+        for kind, table in TABLES.items():
+            ids = [r.id for r in batch if r.kind == kind and r.id is not None]
+            claimed[kind] = set()
+            for start in range(0, len(ids), 1000):
+                chunk = ids[start : start + 1000]
+                claimed[kind].update(connection.execute(
+                    update(table.__table__).where(table.id.in_(chunk), table.located_at.is_(None))
+                    .values(located_at=now).returning(table.id)).scalars())
+        kept = LocateResult(unfixed=dict(result.unfixed), reasons=list(result.reasons))
+        refs: list[tuple[str, int] | None] = []
+        dropped: set[tuple[str, float]] = set()
+        for fix, index in zip(result.fixes, result.report_indices):
+            report = batch[index]
+            if report.id is not None:
+                if report.id not in claimed[report.kind]:
+                    dropped.add((fix.tag_id, fix.timestamp))  # located elsewhere, or twice here
+                    continue
+                claimed[report.kind].discard(report.id)  # a second fix for it is a duplicate
+            kept.fixes.append(fix)
+            kept.report_indices.append(index)
+            refs.append((report.kind, report.id) if report.id is not None else None)
+        kept.events = [e for e in result.events if (e.tag_id, e.timestamp) not in dropped]
+        repository.insert_fixes(connection, kept.fixes, refs)
         return kept
 
     def newest_ids(self) -> dict[str, int]:

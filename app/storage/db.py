@@ -28,7 +28,7 @@ from pathlib import Path
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import Engine, create_engine, event, exc, text
+from sqlalchemy import Connection, Engine, create_engine, event, exc, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -193,6 +193,7 @@ def make_engine(database_url: str, *, connect_timeout_s: float = 3.0, statement_
                 cursor.execute("PRAGMA synchronous=NORMAL")
             cursor.close()
 
+        _serialise_sqlite_writers(engine)
         return engine
 
     engine = create_engine(
@@ -233,6 +234,36 @@ def make_engine(database_url: str, *, connect_timeout_s: float = 3.0, statement_
             if dbapi_connection is not None:
                 watchdog.disarm(dbapi_connection)
     return engine
+
+
+def _serialise_sqlite_writers(engine: Engine) -> None:
+    """Writers of one process take turns on a Python lock before SQLite's own.
+
+    SQLite allows one writer at a time; the others wait in its busy handler, which *sleeps*
+    (1, 2, 5, 10 ... 100 ms) between tries: with eight request threads writing at once that
+    sleep, not the work, set the pace (112 single-report requests/s measured). Taking a lock
+    in Python first makes the waiting writer wake the moment the previous one is done. The
+    lock is taken just before a transaction's first write (the sqlite3 module begins the
+    transaction there, so earlier reads never hold a stale snapshot) and released when the
+    connection goes back to the pool, after its commit or rollback. Other processes on the
+    same file still meet SQLite's busy handler; several workers on SQLite is not the setup for
+    load (PostgreSQL is)."""
+    lock = threading.RLock()
+    writes = ("INSERT", "UPDATE", "DELETE", "REPLAC")
+
+    @event.listens_for(engine, "before_cursor_execute")
+    def _take_turn(conn, _cursor, statement, _parameters, _context, _executemany):
+        record = conn.connection._connection_record
+        if record is not None and not record.info.get("writing") and statement.lstrip()[:6].upper() in writes:
+            lock.acquire()
+            record.info["writing"] = True
+
+    def _give_back(_dbapi_connection, record, *_):
+        if record is not None and record.info.pop("writing", False):
+            lock.release()
+
+    event.listen(engine, "checkin", _give_back)
+    event.listen(engine, "invalidate", _give_back)
 
 
 _local = threading.local()
@@ -339,6 +370,19 @@ class Database:
             with _long_work(timeout_s), self.sessions() as session:
                 with session.begin():
                     yield session
+        except (exc.DBAPIError, exc.TimeoutError) as error:
+            self._raise_if_unreachable(error)
+            raise
+
+    @contextmanager
+    def transaction(self, *, timeout_s: float | None = None) -> Iterator[Connection]:
+        """A Core connection in a transaction, for hot paths that need no ORM session (the
+        ingestion writer, the locator's store): committed when the block ends, with the same
+        fail-fast and error mapping as :meth:`unit_of_work`."""
+        self._guard()
+        try:
+            with _long_work(timeout_s), self.engine.begin() as connection:
+                yield connection
         except (exc.DBAPIError, exc.TimeoutError) as error:
             self._raise_if_unreachable(error)
             raise

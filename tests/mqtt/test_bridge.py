@@ -86,7 +86,9 @@ def test_reports_over_mqtt_are_stored_located_and_published(mqtt_server, listene
     drain(live)
     history = c.get("/api/v1/positions", params={"tag_id": tag}).json()["positions"]
     assert [p["timestamp"] for p in history] == [100.0, 101.0]
-    assert live.services.mqtt.ingest.stored == 3 and live.services.mqtt.ingest.refused == 3
+    ingest = live.services.mqtt.ingest
+    wait_until(lambda: ingest.stored == 3, what="the WiFi scan stored too")
+    assert ingest.refused == 3
     c.close()
 
 

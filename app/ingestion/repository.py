@@ -4,6 +4,8 @@ Core statements on a Connection (the ingestion writer's hot path: no ORM unit of
 
 from __future__ import annotations
 
+import functools
+
 from sqlalchemy import Connection, select
 from sqlalchemy.dialects import postgresql, sqlite
 
@@ -12,13 +14,21 @@ from app.storage.models import Tag, UwbMeasurement, WifiScan
 UWB, WIFI, TAGS = UwbMeasurement.__table__, WifiScan.__table__, Tag.__table__
 
 
-def _insert(connection: Connection, table):
-    dialect = connection.dialect.name
-    if dialect == "postgresql":
-        return postgresql.insert(table)
-    if dialect == "sqlite":
-        return sqlite.insert(table)
-    raise RuntimeError(f"unsupported database dialect {dialect!r}")
+_INSERTS = {"postgresql": postgresql.insert, "sqlite": sqlite.insert}
+
+
+@functools.cache
+def _statements(dialect: str) -> dict:
+    """The hot path's statements, built once per dialect (building one costs more than
+    executing it on a single row)."""
+    insert = _INSERTS[dialect]
+    return {
+        "tags": insert(TAGS).on_conflict_do_nothing(index_elements=["id"]),
+        "uwb": insert(UWB).returning(UWB.c.id, sort_by_parameter_order=True),
+        "uwb_keyed": insert(UWB).on_conflict_do_nothing(index_elements=["gateway_id", "seq"])
+        .returning(UWB.c.id, UWB.c.gateway_id, UWB.c.seq),
+        "wifi": insert(WIFI).returning(WIFI.c.id, sort_by_parameter_order=True),
+    }
 
 
 def tag_sites(connection: Connection, tag_ids: set[str]) -> dict[str, str]:
@@ -30,8 +40,8 @@ def tag_sites(connection: Connection, tag_ids: set[str]) -> dict[str, str]:
 def register_tags(connection: Connection, tags: dict[str, str]) -> None:
     """Insert tag -> site pairs that do not exist yet (a concurrent insert wins quietly)."""
     if tags:
-        statement = _insert(connection, TAGS).on_conflict_do_nothing(index_elements=["id"])
-        connection.execute(statement, [{"id": t, "site_id": s} for t, s in tags.items()])
+        connection.execute(_statements(connection.dialect.name)["tags"],
+                           [{"id": t, "site_id": s} for t, s in tags.items()])
 
 
 def insert_uwb(connection: Connection, rows: list[dict]) -> list[int | None]:
@@ -41,16 +51,12 @@ def insert_uwb(connection: Connection, rows: list[dict]) -> list[int | None]:
     ids: list[int | None] = [None] * len(rows)
     keyed = [i for i, r in enumerate(rows) if r["gateway_id"] is not None and r["seq"] is not None]
     plain = [i for i, r in enumerate(rows) if r["gateway_id"] is None or r["seq"] is None]
+    statements = _statements(connection.dialect.name)
     if plain:
-        statement = _insert(connection, UWB).returning(UWB.c.id, sort_by_parameter_order=True)
-        for i, new_id in zip(plain, connection.execute(statement, [rows[i] for i in plain]).scalars()):
+        for i, new_id in zip(plain, connection.execute(statements["uwb"], [rows[i] for i in plain]).scalars()):
             ids[i] = new_id
     if keyed:
-        statement = (
-            _insert(connection, UWB)
-            .on_conflict_do_nothing(index_elements=["gateway_id", "seq"])
-            .returning(UWB.c.id, UWB.c.gateway_id, UWB.c.seq)
-        )
+        statement = statements["uwb_keyed"]
         where = {(rows[i]["gateway_id"], rows[i]["seq"]): i for i in keyed}
         # One statement per chunk keeps RETURNING rows and parameters in one round trip.
         for start in range(0, len(keyed), 500):
@@ -63,5 +69,4 @@ def insert_uwb(connection: Connection, rows: list[dict]) -> list[int | None]:
 def insert_wifi(connection: Connection, rows: list[dict]) -> list[int]:
     if not rows:
         return []
-    statement = _insert(connection, WIFI).returning(WIFI.c.id, sort_by_parameter_order=True)
-    return list(connection.execute(statement, rows).scalars())
+    return list(connection.execute(_statements(connection.dialect.name)["wifi"], rows).scalars())

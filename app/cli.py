@@ -18,7 +18,7 @@ def _settings(args: argparse.Namespace):
     from app.config import Settings
 
     overrides = {}
-    for name in ("database_url", "host", "port", "workers"):
+    for name in ("database_url", "host", "port", "workers", "role"):
         value = getattr(args, name, None)
         if value is not None:
             overrides[name] = value
@@ -63,6 +63,39 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 # Clients send the websocket little (an auth message, pings): a megabyte frame is an attack.
 WS_MAX_BYTES = 64 * 1024
+
+
+def cmd_locate(args: argparse.Namespace) -> int:
+    """A locator process: partitions of the broker's log in, fixes out, until SIGTERM or Ctrl-C."""
+    import asyncio
+    import signal
+
+    from app.services import Services
+
+    settings = _settings(args).model_copy(update={"role": "locate"})
+    if not settings.broker_url:
+        raise CommandError("locus locate needs LOCUS_BROKER_URL=nats://host:4222 (the log it locates from)")
+    _database(args).dispose()
+
+    async def run() -> None:
+        from app.middleware import install_log_filters
+
+        install_log_filters()
+        services = Services.create(settings)
+        await services.start()
+        print(f"Locus locator on {services.db.safe_url}, log {settings.broker_url} "
+              f"({settings.partitions} partitions)", flush=True)
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, stop.set)
+        try:
+            await stop.wait()
+        finally:
+            await services.stop()
+
+    asyncio.run(run())
+    return 0
 
 
 def _safe_url(url: str) -> str:
@@ -450,7 +483,15 @@ def build_parser() -> argparse.ArgumentParser:
     serve = sub.add_parser("serve", help="run the server")
     server_options(serve)
     serve.add_argument("--workers", type=int, default=None)
+    serve.add_argument("--role", choices=("all", "ingest"), default=None,
+                       help="all: take reports and locate them (default); ingest: take reports only, for "
+                            "`locus locate` processes to locate (needs LOCUS_BROKER_URL)")
     serve.set_defaults(func=cmd_serve)
+
+    locate = sub.add_parser("locate", help="locate reports from the broker's log, serving no HTTP "
+                                           "(needs LOCUS_BROKER_URL)")
+    locate.add_argument("--database-url", default=None)
+    locate.set_defaults(func=cmd_locate)
 
     demo = sub.add_parser("demo", help="the server with a seeded demo flat and simulated tags")
     server_options(demo)

@@ -29,6 +29,26 @@ class Settings(BaseSettings):
         default=None,
         description="redis://... to fan positions out between several workers; unset = in-process.",
     )
+    broker_url: str | None = Field(
+        default=None,
+        description="nats://host:4222: a durable log (NATS JetStream) between ingestion and locating, partitioned "
+                    "by tag, so several processes and hosts share the work (`locus serve --role ingest`, "
+                    "`locus locate`) and fixes reach every process's websockets; unset = one process does both.",
+    )
+    role: Literal["all", "ingest", "locate"] = Field(
+        default="all",
+        description="What this process does: all (serve HTTP, take reports and locate them), ingest (serve HTTP "
+                    "and take reports; locators elsewhere, through LOCUS_BROKER_URL) or locate (`locus locate`).",
+    )
+    partitions: int = Field(
+        default=16, ge=1, le=1024,
+        description="Partitions of the report log (fixed for an installation: a tag's partition is a hash of its id "
+                    "modulo this); at least the most locator processes you will run.",
+    )
+    partition_lease_s: float = Field(
+        default=6.0, ge=1.0, le=300.0,
+        description="A locator that stops renewing its partitions loses them after this long; the others take them.",
+    )
     namespace: str = Field(
         default="locus", min_length=1, max_length=64, pattern=r"^[A-Za-z0-9._-]+$",
         description="Names this installation on shared brokers (the Redis channel `<namespace>:positions`, the MQTT "

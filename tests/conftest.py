@@ -178,9 +178,13 @@ class ServerProcess:
 
     Output goes to ``log_path``; ``kill()`` is SIGKILL, with no chance to clean up."""
 
-    def __init__(self, database_url: str, log_path: Path, *, env: dict[str, str] | None = None, workers: int = 1):
+    def __init__(self, database_url: str, log_path: Path, *, env: dict[str, str] | None = None, workers: int = 1,
+                 role: str | None = None):
+        """``role``: ``ingest`` for ``locus serve --role ingest``, ``locate`` for ``locus locate``
+        (no HTTP: started once its log says so)."""
         self.database_url = database_url
         self.workers = workers
+        self.role = role
         self.log_path = log_path
         self.port = free_port()
         self.env = {**os.environ, "LOCUS_LOG_LEVEL": "info", **(env or {})}
@@ -192,16 +196,24 @@ class ServerProcess:
         import sys
 
         log = open(self.log_path, "ab")
-        self.process = subprocess.Popen(
-            [sys.executable, "-m", "app.cli", "serve", "--port", str(self.port), "--database-url", self.database_url,
-             "--workers", str(self.workers)],
-            stdout=log, stderr=subprocess.STDOUT, env=self.env, cwd=REPO_ROOT,
-        )
+        if self.role == "locate":
+            argv = ["locate", "--database-url", self.database_url]
+        else:
+            argv = ["serve", "--port", str(self.port), "--database-url", self.database_url, "--workers", str(self.workers)]
+            argv += ["--role", self.role] if self.role else []
+        started_lines = self.log.count("Locus locator on") if self.log_path.exists() else 0
+        self.process = subprocess.Popen([sys.executable, "-m", "app.cli", *argv], stdout=log, stderr=subprocess.STDOUT,
+                                        env=self.env, cwd=REPO_ROOT)
         log.close()
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self.process.poll() is not None:
                 raise RuntimeError(f"server exited with {self.process.returncode}: {self.log_path.read_text()[-2000:]}")
+            if self.role == "locate":
+                if self.log.count("Locus locator on") > started_lines:
+                    return self
+                time.sleep(0.1)
+                continue
             try:
                 if httpx.get(f"{self.base_url}/api/v1/health", timeout=1).status_code == 200:
                     return self

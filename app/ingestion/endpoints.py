@@ -38,7 +38,7 @@ async def _ingest(request: Request, services: ServicesDep, principal, model, kin
     metrics.reports_received.labels(kind, "http").inc(result.accepted)
     if result.duplicates:
         metrics.reports_duplicate.labels(kind, "http").inc(result.duplicates)
-    await services.locator.submit(result.reports)
+    await services.dispatch(result.reports)
     body = Accepted(accepted=result.accepted, duplicates=result.duplicates, ignored_aps=result.ignored_aps)
     return JSONResponse(status_code=202, content=body.model_dump())
 

@@ -339,6 +339,18 @@ class Engine:
         for engine in self._engines.values():
             engine.forget_tag(tag_id)
 
+    def knows(self, tag_id: str) -> bool:
+        """Whether the engine holds state for the tag (a tag it has not seen, or evicted, or
+        one whose partition it only just took over, starts from :meth:`seed_zones`)."""
+        return any(tag_id in engine._tags for engine in self._engines.values())
+
+    def seed_zones(self, zones: dict[str, tuple[str, str | None, str | None]]) -> None:
+        """Start tags the engine does not know in the zone they were last in
+        (``{tag_id: (site_id, zone_id, floor)}``, as stored): after a restart, or a partition
+        moving to this process, a tag already in a zone makes no second "enter"."""
+        for tag_id, (site_id, zone_id, floor) in zones.items():
+            self._engine(*self._site_key(site_id)).seed_zone(tag_id, zone_id, floor)
+
     def state_counts(self) -> dict[str, int]:
         """How many per-tag entries the engine holds (tag states, tracks, tracker slots)."""
         counts = {"tags": 0, "tracks": 0, "tracker_slots": 0}
@@ -814,6 +826,10 @@ class MethodEngine:
 
     def forget_tag(self, tag_id: str) -> None:
         self._drop(tag_id)
+
+    def seed_zone(self, tag_id: str, zone_id: str | None, floor: str | None) -> None:
+        if tag_id not in self._tags:
+            self._tags[tag_id] = _TagState(zone_id=zone_id, floor=floor)
 
 
 _ABSENT = object()

@@ -48,6 +48,9 @@ class ReportStore(Protocol):
         """Stored reports not yet located, oldest first: with ids up to ``up_to`` per kind, or
         received more than ``older_than_s`` ago."""
 
+    def zone_states(self, tag_ids: set[str]) -> dict[str, tuple[str, str | None, str | None]]:
+        """Each tag's last stored zone state, ``{tag_id: (site_id, zone_id, floor)}``."""
+
 
 class Locator:
     def __init__(
@@ -61,8 +64,13 @@ class Locator:
         sweep_s: float = 60.0,
         stale_after_s: float = 30.0,
         unavailable: tuple[type[BaseException], ...] = (),
+        source=None,
     ):
+        """``source``: where reports come from when not from :meth:`submit`, the partitions of
+        a durable log (``app.broker.nats.PartitionSource``): batches come with the
+        acknowledgements to send once their fixes are stored."""
         self.engine = engine
+        self.source = source
         self._reports = reports
         self._publish = publish
         self._batch_max = batch_max
@@ -113,6 +121,9 @@ class Locator:
         return not self._recovered.is_set()
 
     async def _run(self) -> None:
+        if self.source is not None:
+            await self._run_partitions()
+            return
         await self._recover_from_before_start()
         next_sweep = time.monotonic() + self._sweep_s
         while True:
@@ -137,6 +148,42 @@ class Locator:
                     self._submitted_at.popleft()
                 metrics.queue_depth.dec(len(batch))
                 metrics.locator_lag.set(self.lag_s)
+
+    async def _run_partitions(self) -> None:
+        """Brokered: the log holds every report until its fixes are stored, so nothing needs
+        recovering at start; reports the log never got (an ingester died between storing and
+        publishing) are found by the sweep, each by the holder of its tag's partition."""
+        self._recovered.set()
+        next_sweep = time.monotonic() + self._sweep_s
+        while True:
+            try:
+                batch, acks = await asyncio.wait_for(self.source.next_batch(),
+                                                     timeout=max(0.0, next_sweep - time.monotonic()))
+            except asyncio.TimeoutError:
+                await self._sweep_held()
+                next_sweep = time.monotonic() + self._sweep_s
+                continue
+            if await self._process(batch, submitted_at=time.monotonic()):
+                for ack in acks:
+                    try:
+                        await ack()
+                    except Exception as error:  # the broker sends it again; the store keeps it single
+                        log.warning("acknowledging a batch failed (%s)", error)
+
+    async def _sweep_held(self) -> None:
+        """One pass over the oldest stale unlocated reports, locating those of partitions held here."""
+        try:
+            stale = await self._with_database(self._reports.unlocated, up_to=None, older_than_s=self._stale_after_s,
+                                              limit=self._batch_max)
+        except asyncio.CancelledError:
+            raise
+        except Exception:
+            log.exception("looking for unlocated reports failed")
+            return
+        mine = [report for report in stale if self.source.holds(report.tag_id)]
+        if mine and await self._process(mine):
+            self.recovered_total += len(mine)
+            metrics.reports_recovered.inc(len(mine))
 
     async def _recover_from_before_start(self) -> None:
         try:
@@ -165,11 +212,22 @@ class Locator:
             self.recovered_total += len(batch)
             metrics.reports_recovered.inc(len(batch))
 
+    def _locate(self, batch: list[Report]) -> LocateResult:
+        """The engine's fixes for ``batch``, after starting tags it does not know in their last
+        stored zone (so a restart or a takeover makes no second "enter")."""
+        unknown = {report.tag_id for report in batch if not self.engine.knows(report.tag_id)}
+        if unknown:
+            try:
+                self.engine.seed_zones(self._reports.zone_states(unknown))
+            except self._unavailable:
+                pass  # not worth holding the batch for: at worst one repeated "enter"
+        return self.engine.locate(batch)
+
     async def _process(self, batch: list[Report], *, submitted_at: float | None = None) -> bool:
         """Locate, store and publish ``batch``; False when its fixes could not be stored.
         ``submitted_at``: when its oldest part was queued (monotonic), for the latency metric."""
         try:
-            result = await asyncio.to_thread(self.engine.locate, batch)
+            result = await asyncio.to_thread(self._locate, batch)
         except asyncio.CancelledError:
             raise
         except Exception:

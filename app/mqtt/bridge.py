@@ -182,7 +182,7 @@ class MqttIngest:
                 metrics.reports_duplicate.labels(kind, "mqtt").inc(outcome.duplicates)
         if outcome.reports:
             self.stored += len(outcome.reports)
-            future = asyncio.run_coroutine_threadsafe(self.services.locator.submit(outcome.reports), self.loop)
+            future = asyncio.run_coroutine_threadsafe(self.services.dispatch(outcome.reports), self.loop)
             try:
                 future.result(timeout=60)  # back-pressure: the broker's window waits while the locator catches up
             except Exception as error:  # stored already: the recovery sweep locates them
@@ -201,8 +201,10 @@ class MqttBridge:
     process holds the installation's MQTT lock (checked every few seconds, so another process
     takes over when the holder dies)."""
 
-    def __init__(self, services):
+    def __init__(self, services, *, ingest: bool = True):
+        """``ingest``: also take reports (in a process of a role that ingests)."""
         settings = services.settings
+        self._ingest_enabled = ingest
         self.services = services
         self.address = BrokerAddress.parse(settings.mqtt_url)
         self.prefix = settings.mqtt_topic_prefix
@@ -218,8 +220,9 @@ class MqttBridge:
     def start(self, loop: asyncio.AbstractEventLoop) -> None:
         self._loop = loop
         self.publisher.start()
-        self._supervisor = threading.Thread(target=self._supervise, name="locus-mqtt-lock", daemon=True)
-        self._supervisor.start()
+        if self._ingest_enabled:
+            self._supervisor = threading.Thread(target=self._supervise, name="locus-mqtt-lock", daemon=True)
+            self._supervisor.start()
 
     def _supervise(self) -> None:
         while not self._stop.is_set():

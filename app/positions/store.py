@@ -15,7 +15,7 @@ from app.locating.site_model import SiteModel
 from app.positions import repository
 from app.storage.db import Database
 from app.storage.writer import GroupWriter
-from app.storage.models import UwbMeasurement, WifiScan
+from app.storage.models import LatestPosition, UwbMeasurement, WifiScan
 
 TABLES = {"uwb": UwbMeasurement, "wifi": WifiScan}
 _FROM_ROW = {"uwb": uwb_report_from_row, "wifi": wifi_report_from_row}
@@ -63,6 +63,16 @@ class DatabaseReportStore:
         kept.events = [e for e in result.events if (e.tag_id, e.timestamp) not in dropped]
         repository.insert_fixes(connection, kept.fixes, refs)
         return kept
+
+    def zone_states(self, tag_ids: set[str]) -> dict[str, tuple[str, str | None, str | None]]:
+        """Each tag's last stored zone state: {tag_id: (site_id, occupied zone, floor)}."""
+        if not tag_ids:
+            return {}
+        with self._db.transaction() as connection:
+            rows = connection.execute(select(LatestPosition.tag_id, LatestPosition.site_id,
+                                             LatestPosition.occupied_zone_id, LatestPosition.fix)
+                                      .where(LatestPosition.tag_id.in_(tag_ids))).all()
+        return {tag: (site, zone, (fix or {}).get("floor")) for tag, site, zone, fix in rows}
 
     def newest_ids(self) -> dict[str, int]:
         with self._db.unit_of_work() as session:

@@ -24,7 +24,8 @@ def free_port() -> int:
 class BenchServer:
     """``locus serve`` on a free port; ``database_url`` None = a new SQLite file."""
 
-    def __init__(self, database_url: str | None = None, *, workers: int = 1, env: dict[str, str] | None = None):
+    def __init__(self, database_url: str | None = None, *, workers: int = 1, env: dict[str, str] | None = None,
+                 role: str | None = None, key: str | None = None):
         self.tmp = tempfile.mkdtemp(prefix="locus-bench-")
         self.database_url = database_url or f"sqlite:///{self.tmp}/bench.db"
         self.port = free_port()
@@ -32,15 +33,17 @@ class BenchServer:
         self.env = {**os.environ, "LOCUS_DATABASE_URL": self.database_url, "LOCUS_LOG_LEVEL": "warning",
                     **(env or {})}
         self.workers = workers
-        self.key = subprocess.run([sys.executable, "-m", "app.cli", "auth", "create-key", "--name",
-                                   f"bench-{self.port}", "--scope", "admin"], env=self.env, cwd=REPO,
-                                  capture_output=True, text=True, check=True).stdout.strip()
+        self.role = role
+        self.key = key or subprocess.run([sys.executable, "-m", "app.cli", "auth", "create-key", "--name",
+                                          f"bench-{self.port}", "--scope", "admin"], env=self.env, cwd=REPO,
+                                         capture_output=True, text=True, check=True).stdout.strip()
         self.headers = {"Authorization": f"Bearer {self.key}"}
         self.process = None
 
     def __enter__(self) -> BenchServer:
+        role = ["--role", self.role] if self.role else []
         self.process = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(self.port),
-                                         "--workers", str(self.workers)], env=self.env, cwd=REPO,
+                                         "--workers", str(self.workers), *role], env=self.env, cwd=REPO,
                                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         for _ in range(600):
             try:
@@ -71,3 +74,28 @@ def fresh_postgres_schema(url: str) -> str:
     with psycopg.connect(url.replace("+psycopg", ""), autocommit=True) as conn:
         conn.execute(f'CREATE SCHEMA "{schema}"')
     return f"{url}?options=-csearch_path%3D{schema}"
+
+
+class BenchLocator:
+    """``locus locate`` on the same database and broker (no HTTP)."""
+
+    def __init__(self, database_url: str, env: dict[str, str]):
+        self.env = {**os.environ, "LOCUS_DATABASE_URL": database_url, "LOCUS_LOG_LEVEL": "info", **env}
+        self.log = tempfile.NamedTemporaryFile(prefix="locus-locator-", suffix=".log", delete=False)
+        self.process = None
+
+    def __enter__(self) -> BenchLocator:
+        self.process = subprocess.Popen([sys.executable, "-m", "app.cli", "locate"], env=self.env, cwd=REPO,
+                                        stdout=self.log, stderr=subprocess.STDOUT)
+        for _ in range(600):
+            if "Locus locator on" in Path(self.log.name).read_text(errors="replace"):
+                return self
+            if self.process.poll() is not None:
+                raise RuntimeError(Path(self.log.name).read_text()[-2000:])
+            time.sleep(0.1)
+        raise RuntimeError("bench locator did not start")
+
+    def __exit__(self, *exc) -> None:
+        if self.process is not None:
+            self.process.terminate()
+            self.process.wait(timeout=30)

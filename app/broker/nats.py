@@ -186,10 +186,12 @@ class NatsBroker:
 
     async def close(self) -> None:
         if self.nc is not None:
+            # Everything worth keeping is acknowledged or in the log: no need to drain pending
+            # pull requests (a drain waits out their expiry, up to 30 s).
             try:
-                await self.nc.drain()
+                await asyncio.wait_for(self.nc.close(), timeout=5)
             except Exception:
-                await self.nc.close()
+                pass
 
 
 class BrokerBus:

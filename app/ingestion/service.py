@@ -258,18 +258,30 @@ class Ingestion:
 
     def __init__(self, db, site_models: SiteModels, settings: Settings, writer):
         """``writer``: the process's :class:`~app.storage.writer.GroupWriter`."""
+        from app.survey.sessions import SurveyCapture
+
         self.site_models = site_models
         self.settings = settings
         self.tags = TagSites(db, site_models)
         self.writer = writer
+        self.surveys = SurveyCapture(db)
 
     def _store(self, table: str, rows: list[dict], new_tags: dict[str, str]) -> list[int | None]:
+        """Store the rows (and the fingerprints of tags that are surveying, in the same
+        transaction); each row's id, None for a duplicate."""
+        from app.survey.sessions import store_fingerprints
+
         if not rows and not new_tags:
             return []
+        captured = self.surveys.fingerprints(table, rows, self.site_models)
 
         def apply(connection) -> list[int | None]:
             repository.register_tags(connection, new_tags)
-            return (repository.insert_uwb if table == "uwb" else repository.insert_wifi)(connection, rows)
+            ids = (repository.insert_uwb if table == "uwb" else repository.insert_wifi)(connection, rows)
+            fresh = [c for c, report_id in zip(captured, ids) if c is not None and report_id is not None]
+            if fresh:
+                store_fingerprints(connection, fresh)
+            return ids
 
         return self.writer.write(apply, size=len(rows))
 

@@ -210,6 +210,41 @@ def _unlocated_index(table: str) -> Index:
     return Index(f"ix_{table}_unlocated", "id", postgresql_where=where, sqlite_where=where)
 
 
+class SurveySession(Base):
+    """A survey being collected from one tag's live reports (issue 12): a zone for FAUL (seed
+    000 §3.4: every distance vector is a zone fingerprint), a WiFi reference point, or a
+    labelled UWB point for the fingerprint baselines."""
+
+    __tablename__ = "survey_sessions"
+    __table_args__ = (
+        # One open (active or paused) session per tag.
+        Index("ix_survey_sessions_open_tag", "site_id", "tag_id", unique=True,
+              postgresql_where=text("state <> 'stopped'"), sqlite_where=text("state <> 'stopped'")),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    site_id: Mapped[str] = mapped_column(String(64), _site_fk())
+    kind: Mapped[str] = mapped_column(String(16))  # zone | wifi | uwb_labelled
+    tag_id: Mapped[str] = mapped_column(String(64))
+    zone_id: Mapped[str | None] = mapped_column(String(64))
+    floor_id: Mapped[str | None] = mapped_column(String(64))
+    x_m: Mapped[float | None] = mapped_column(Float)
+    y_m: Mapped[float | None] = mapped_column(Float)
+    rp_id: Mapped[str | None] = mapped_column(String(64))
+    # Secondary placeholders whose auxiliary anchors stand while a zone is surveyed.
+    auxiliary_anchors: Mapped[list | None] = mapped_column(JSON)
+    target_count: Mapped[int | None] = mapped_column(Integer)
+    duration_s: Mapped[float | None] = mapped_column(Float)
+    state: Mapped[str] = mapped_column(String(16), default="active")  # active | paused | stopped
+    count: Mapped[int] = mapped_column(Integer, default=0)
+    # Active time before the current stretch, and when the current stretch began (None: paused).
+    active_s: Mapped[float] = mapped_column(Float, default=0.0)
+    resumed_at: Mapped[datetime | None] = mapped_column()
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    stopped_at: Mapped[datetime | None] = mapped_column()
+    stop_reason: Mapped[str | None] = mapped_column(String(32))
+
+
 class UwbMeasurement(Base):
     """One UWB report as received: its ranges with diagnostics, or a FAUL distance vector."""
 

@@ -9,14 +9,14 @@ from pydantic import TypeAdapter, ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from app.auth.dependencies import AdminKey, ReadKey
-from app.bodies import JSON, JSON_LINES, parse_json, require_media_type
+from app.bodies import JSON, JSON_LINES, parse_json, read_json, require_media_type
 from app.dependencies import ServicesDep, SessionDep
 from app.deployment.schemas import ENTITY_ID_PATTERN
 from app.deployment.service import require_site
 from app.errors import LocusError
 from app.openapi import body_of, errors_for
-from app.survey import service
-from app.survey.schemas import SurveySummary, UwbFingerprintIn, WifiFingerprintIn
+from app.survey import service, sessions
+from app.survey.schemas import SurveySessionOut, SurveyStart, SurveySummary, UwbFingerprintIn, WifiFingerprintIn
 
 router = APIRouter(prefix="/api/v1/sites/{site_id}/fingerprints", tags=["survey"])
 SiteId = Annotated[str, Path(pattern=ENTITY_ID_PATTERN, max_length=64)]
@@ -74,3 +74,59 @@ def clear_fingerprints(site_id: SiteId, session: SessionDep, services: ServicesD
     services.sites.invalidate(site_id)
     return Response(status_code=204)
 
+
+
+surveys = APIRouter(prefix="/api/v1/sites/{site_id}/surveys", tags=["survey"])
+_START = TypeAdapter(SurveyStart)
+SessionId = Annotated[int, Path(ge=1, le=2**31 - 1)]
+
+
+@surveys.post("", status_code=201, response_model=SurveySessionOut,
+              responses=errors_for(400, 401, 403, 404, 409, 413, 415, 422, 503), openapi_extra=body_of(SurveyStart))
+async def start_survey(site_id: SiteId, request: Request, services: ServicesDep, principal: AdminKey):
+    """Put the site in collection mode for one tag: its reports become fingerprints until the
+    session has ``count`` of them or ``duration_s`` of collecting, or is stopped."""
+    body: SurveyStart = await read_json(request, _START)
+
+    def work() -> dict:
+        with services.db.unit_of_work() as session:
+            return sessions.start(session, site_id, body)
+
+    result = await run_in_threadpool(work)
+    services.ingestion.surveys.forget(site_id)
+    return result
+
+
+@surveys.get("", response_model=list[SurveySessionOut], responses=errors_for(401, 403, 404, 422, 503))
+def list_surveys(site_id: SiteId, session: SessionDep, principal: ReadKey):
+    return sessions.list_sessions(session, site_id)
+
+
+@surveys.get("/{session_id}", response_model=SurveySessionOut, responses=errors_for(401, 403, 404, 422, 503))
+def get_survey(site_id: SiteId, session_id: SessionId, session: SessionDep, principal: ReadKey):
+    """A session's progress: fingerprints so far, their density per square metre of the zone,
+    time collecting, what is left."""
+    return sessions.get(session, site_id, session_id)
+
+
+def _action(action: str):
+    async def act(site_id: SiteId, session_id: SessionId, services: ServicesDep, principal: AdminKey):
+        def work() -> dict:
+            with services.db.unit_of_work() as session:
+                return sessions.change(session, site_id, session_id, action)
+
+        result = await run_in_threadpool(work)
+        services.ingestion.surveys.forget(site_id)
+        if action == "stop":
+            services.sites.invalidate(site_id)  # the new fingerprints train the site's models
+        return result
+
+    act.__name__ = f"{action}_survey"
+    act.__doc__ = {"pause": "Stop collecting for now; resume later.", "resume": "Collect again after a pause.",
+                   "stop": "End the session (its fingerprints stay); the site's models train on them."}[action]
+    return act
+
+
+for _name in ("pause", "resume", "stop"):
+    surveys.add_api_route(f"/{{session_id}}/{_name}", _action(_name), methods=["POST"], response_model=SurveySessionOut,
+                          responses=errors_for(401, 403, 404, 409, 422, 503))

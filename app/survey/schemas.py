@@ -56,3 +56,51 @@ class SurveySummary(BaseModel):
     uwb_fingerprints: int
     wifi_by_floor: dict[str, int]
     uwb_by_zone: dict[str, int]
+
+
+class SurveyStart(BaseModel):
+    """A survey session to open: what to collect from which tag, and until when."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    kind: Literal["zone", "wifi", "uwb_labelled"] = Field(
+        description="zone: every distance vector of the tag is a fingerprint of zone_id (FAUL, seed 000 §3.4); "
+                    "wifi: every scan a fingerprint at the point; uwb_labelled: every distance vector a fingerprint "
+                    "at the point (the kNN baselines).")
+    tag_id: EntityId = Field(description="The surveying tag (or phone).")
+    zone_id: EntityId | None = Field(default=None, description="The zone surveyed (zone); for uwb_labelled, the zone "
+                                                               "the point counts for (default: the one it lies in).")
+    rp_id: EntityId | None = Field(default=None, description="A reference point of the deployment (wifi, uwb_labelled).")
+    floor: EntityId | None = None
+    x_m: Coordinate | None = None
+    y_m: Coordinate | None = None
+    auxiliary_anchors: list[EntityId] | None = Field(
+        default=None, max_length=1000,
+        description="Secondary placeholders whose auxiliary anchors stand during a zone survey (seed 000).")
+    count: int | None = Field(default=None, ge=1, le=10_000_000, description="Stop after this many fingerprints.")
+    duration_s: float | None = Field(default=None, gt=0, le=30 * 86_400, allow_inf_nan=False,
+                                     description="Stop after this many seconds of collecting (pauses not counted).")
+
+
+class SurveySessionOut(BaseModel):
+    id: int
+    site_id: str
+    kind: str
+    tag_id: str
+    zone_id: str | None
+    floor: str | None
+    x_m: float | None
+    y_m: float | None
+    rp_id: str | None
+    auxiliary_anchors: list[str]
+    count: int = Field(description="Fingerprints collected so far.")
+    target_count: int | None
+    duration_s: float | None
+    state: Literal["active", "paused", "stopped"]
+    stop_reason: str | None
+    active_s: float = Field(description="Seconds collecting so far (pauses not counted).")
+    density_per_m2: float | None = Field(description="Fingerprints per square metre of the zone.")
+    remaining_count: int | None
+    remaining_s: float | None
+    created_at: float
+    stopped_at: float | None

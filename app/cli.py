@@ -311,28 +311,6 @@ def cmd_deploy_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_fingerprints_import(args: argparse.Namespace) -> int:
-    from app.errors import LocusError
-    from app.jsonl import read_jsonl
-    from app.survey import service
-
-    from app.evaluation.progress import ProgressBar
-
-    db = _database(args)
-    try:
-        lines = [line for line in read_jsonl(Path(args.file)) if line.get("kind") in service.SURVEY_KINDS]
-        bar = ProgressBar(f"import {Path(args.file).name}")
-        with db.unit_of_work(timeout_s=LONG_WORK_S) as session:
-            summary = service.import_lines(session, args.site, lines,
-                                           progress=lambda done: bar.update(done, len(lines)))
-        bar.close()
-    except LocusError as exc:
-        print(exc.to_dict()["detail"], file=sys.stderr)
-        return 2
-    print(summary.model_dump_json())
-    return 0
-
-
 def cmd_auth_create_key(args: argparse.Namespace) -> int:
     """Print the new key's secret alone on stdout, once (only its hash is stored)."""
     from pydantic import TypeAdapter, ValidationError
@@ -469,6 +447,7 @@ def cmd_dataset_convert(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from app.calibration.cli import add_commands as add_anchor_commands
+    from app.survey.cli import add_commands as add_survey_commands
     from app.config import NLOS_CLASSIFIERS
 
     parser = argparse.ArgumentParser(prog="locus", description=__doc__)
@@ -538,13 +517,6 @@ def build_parser() -> argparse.ArgumentParser:
     revoke.add_argument("--database-url", default=None)
     revoke.set_defaults(func=cmd_auth_revoke)
 
-    fp = sub.add_parser("fingerprints", help="survey data").add_subparsers(dest="action", required=True)
-    fpi = fp.add_parser("import", help="wifi_fingerprint / uwb_fingerprint lines from a JSONL file")
-    fpi.add_argument("file")
-    fpi.add_argument("--site", required=True)
-    fpi.add_argument("--database-url", default=None)
-    fpi.set_defaults(func=cmd_fingerprints_import)
-
     ev = sub.add_parser("eval", help="replay a test file through the pipeline and score it")
     ev.add_argument("--deployment", required=True)
     ev.add_argument("--train", default=None)
@@ -578,6 +550,7 @@ def build_parser() -> argparse.ArgumentParser:
     conv.add_argument("out_dir")
     conv.set_defaults(func=cmd_dataset_convert)
     add_anchor_commands(sub)
+    add_survey_commands(sub)
     return parser
 
 

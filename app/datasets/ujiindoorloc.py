@@ -130,7 +130,7 @@ def rp_id(building: int, floor: int, space_id: int, relative_position: int) -> s
 
 
 @contextmanager
-def _open_members(src: Path) -> Iterator[dict[str, Callable[[], IO[str]]]]:
+def open_members(src: Path) -> Iterator[dict[str, Callable[[], IO[str]]]]:
     """Yield {"train": opener, "test": opener} for a zip or a directory."""
     src = Path(src)
     if not src.exists():
@@ -172,10 +172,12 @@ def _open_members(src: Path) -> Iterator[dict[str, Callable[[], IO[str]]]]:
         yield {"train": opener(by_base[TRAIN_CSV]), "test": opener(by_base[TEST_CSV])}
 
 
-def _read_csv(open_: Callable[[], IO[str]], label: str) -> Scans:
+def read_scans_csv(open_: Callable[[], IO[str]], label: str, *, any_ap_names: bool = False) -> Scans:
+    """One CSV in the data set's layout. The AP columns are ``WAPnnn``; with ``any_ap_names``,
+    every column but the nine named ones (a survey exported from Locus names them by BSSID)."""
     with open_() as fh:
         header = [h.strip().strip('"') for h in fh.readline().strip().split(",")]
-        aps = [h for h in header if _WAP.match(h)]
+        aps = [h for h in header if (h not in META_COLUMNS if any_ap_names else _WAP.match(h))]
         missing = [c for c in META_COLUMNS if c not in header]
         if not aps or missing:
             raise ValueError(
@@ -217,9 +219,9 @@ def _read_csv(open_: Callable[[], IO[str]], label: str) -> Scans:
 def load(src: Path | str) -> tuple[Scans, Scans]:
     """Read (training, validation) scans from the zip or a directory."""
     src = Path(src)
-    with _open_members(src) as members:
-        train = _read_csv(members["train"], f"{src}:{TRAIN_CSV}")
-        test = _read_csv(members["test"], f"{src}:{TEST_CSV}")
+    with open_members(src) as members:
+        train = read_scans_csv(members["train"], f"{src}:{TRAIN_CSV}")
+        test = read_scans_csv(members["test"], f"{src}:{TEST_CSV}")
     if train.aps != test.aps:
         raise ValueError(f"{src}: training and validation files list different WAP columns")
     return train, test
@@ -323,7 +325,7 @@ def build_deployment(train: Scans, test: Scans, *, margin_m: float = 10.0) -> di
     }
 
 
-def _rss_map(aps: tuple[str, ...], row: np.ndarray) -> dict[str, float]:
+def rss_map(aps: tuple[str, ...], row: np.ndarray) -> dict[str, float]:
     idx = np.flatnonzero(~np.isnan(row))
     return {aps[j]: float(row[j]) for j in idx}
 
@@ -334,7 +336,7 @@ def _train_lines(
     fl = train.floor_ids()
     for i in range(len(train)):
         tick()
-        rss = _rss_map(train.aps, train.rss_dbm[i])
+        rss = rss_map(train.aps, train.rss_dbm[i])
         if not rss:
             counter["train_empty_skipped"] += 1
             continue
@@ -362,7 +364,7 @@ def _test_lines(
     fl = test.floor_ids()
     for i in np.argsort(test.timestamp_s, kind="stable").tolist():
         tick()
-        rss = _rss_map(test.aps, test.rss_dbm[i])
+        rss = rss_map(test.aps, test.rss_dbm[i])
         if not rss:
             counter["test_empty_skipped"] += 1
             continue

@@ -2,60 +2,67 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Literal
 
-from fastapi import APIRouter, Path, Request, Response
-from pydantic import TypeAdapter, ValidationError
+from fastapi import APIRouter, Path, Query, Request, Response
+from fastapi.responses import StreamingResponse
+from pydantic import TypeAdapter
 from starlette.concurrency import run_in_threadpool
 
 from app.auth.dependencies import AdminKey, ReadKey
-from app.bodies import JSON, JSON_LINES, parse_json, read_json, require_media_type
+from app.bodies import JSON, JSON_LINES, read_json, require_media_type
 from app.dependencies import ServicesDep, SessionDep
 from app.deployment.schemas import ENTITY_ID_PATTERN
-from app.deployment.service import require_site
+from app.deployment.service import export_document, require_site
 from app.errors import LocusError
 from app.openapi import body_of, errors_for
-from app.survey import service, sessions
+from app.survey import formats, repository, service, sessions
 from app.survey.schemas import SurveySessionOut, SurveyStart, SurveySummary, UwbFingerprintIn, WifiFingerprintIn
 
 router = APIRouter(prefix="/api/v1/sites/{site_id}/fingerprints", tags=["survey"])
 SiteId = Annotated[str, Path(pattern=ENTITY_ID_PATTERN, max_length=64)]
-_LINES = TypeAdapter(list[dict[str, Any]])
-_LINE = TypeAdapter(dict[str, Any])
 # A survey import is one transaction: it may take longer than a request.
 IMPORT_TIMEOUT_S = 600.0
+CSV = "text/csv"
+Origin = Annotated[str | None, Query(pattern=r"^-?\d+(\.\d+)?,-?\d+(\.\d+)?$", max_length=64,
+                                     description="E,N: what UJIIndoorLoc coordinates are measured from "
+                                                 "(default: the origin in the site's name, else 0,0)")]
 
 
-def parse_lines(body: bytes, media: str) -> list[dict]:
-    """A JSON array of line objects, or JSON Lines (one object per line, blank lines skipped);
-    a line that is not a JSON object is a 400 naming its number."""
-    if media == JSON and body.lstrip()[:1] == b"[":
-        return parse_json(body, _LINES)
-    lines = []
-    for number, line in enumerate(body.splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            lines.append(_LINE.validate_json(line))
-        except ValidationError as exc:
-            message = exc.errors()[0].get("msg", "invalid")
-            raise LocusError(f"not a JSON object ({message})", status=400, field=f"line {number}") from None
-    return lines
+def _origin(text: str | None) -> tuple[float, float] | None:
+    return None if text is None else tuple(float(v) for v in text.split(","))  # type: ignore[return-value]
+
+
+_IMPORT_BODY = body_of((WifiFingerprintIn, UwbFingerprintIn), array_only=True, json_lines=True,
+                       description="wifi_fingerprint and uwb_fingerprint lines as JSON or JSON Lines, or a CSV "
+                                   "(text/csv) in Locus' layout or UJIIndoorLoc's")
+_IMPORT_BODY["requestBody"]["content"][CSV] = {"schema": {"type": "string", "description": "CSV with a header row"}}
 
 
 @router.post("", response_model=SurveySummary, responses=errors_for(400, 401, 403, 404, 413, 415, 422, 503),
-             openapi_extra=body_of((WifiFingerprintIn, UwbFingerprintIn), array_only=True, json_lines=True,
-                                   description="wifi_fingerprint and uwb_fingerprint lines"))
-async def add_fingerprints(site_id: SiteId, request: Request, services: ServicesDep, principal: AdminKey):
-    """Add ``wifi_fingerprint`` and ``uwb_fingerprint`` lines; all are stored or none."""
-    media = require_media_type(request, (JSON, *JSON_LINES))
+             openapi_extra=_IMPORT_BODY)
+async def add_fingerprints(site_id: SiteId, request: Request, services: ServicesDep, principal: AdminKey,
+                           format: Annotated[Literal["csv", "uji"] | None, Query(
+                               description="for text/csv: Locus' CSV or UJIIndoorLoc's layout (default: from the "
+                                           "header)")] = None,
+                           origin: Origin = None):
+    """Add fingerprints; all are stored or none. Errors name the line or row and column."""
+    media = require_media_type(request, (JSON, *JSON_LINES, CSV))
     body = await request.body()
+    if not body.strip():
+        raise LocusError("empty body", field="body")
 
     def store() -> SurveySummary:
         # A survey can be tens of thousands of lines: parse them off the event loop.
-        lines = parse_lines(body, media)
         with services.db.unit_of_work(timeout_s=IMPORT_TIMEOUT_S) as session:
-            return service.import_lines(session, site_id, lines)
+            if media == CSV:
+                fmt = format or formats.detect_format("upload.csv", body[:65536])
+                if fmt == "jsonl":
+                    raise LocusError("a text/csv body that is not CSV", status=400, field="body")
+                survey = formats.read(body, fmt, export_document(session, site_id), origin=_origin(origin))
+            else:
+                survey = formats.read_jsonl(body)
+            return service.import_file(session, site_id, survey)
 
     result = await run_in_threadpool(store)
     services.sites.invalidate(site_id)
@@ -66,6 +73,26 @@ async def add_fingerprints(site_id: SiteId, request: Request, services: Services
 def fingerprint_summary(site_id: SiteId, session: SessionDep, principal: ReadKey):
     require_site(session, site_id)
     return service.summary(session, site_id)
+
+
+@router.get("/export", responses={**errors_for(401, 403, 404, 422, 503), 200: {
+    "description": "the site's fingerprints as a file", "content": {"application/x-ndjson": {}, CSV: {}}}},
+    response_class=StreamingResponse)
+def export_fingerprints(site_id: SiteId, services: ServicesDep, principal: ReadKey,
+                        format: Annotated[Literal["jsonl", "csv", "uji"], Query(
+                            description="jsonl (lossless), csv (Locus' layout, both kinds) or uji (UJIIndoorLoc's "
+                                        "layout, WiFi only)")] = "jsonl",
+                        origin: Origin = None):
+    """Every fingerprint of the site as a file that ``POST .../fingerprints`` (or ``locus
+    fingerprints import``) reads back."""
+    with services.db.unit_of_work() as session:
+        doc = export_document(session, site_id)
+        wifi = repository.wifi_fingerprints(session, site_id)
+        uwb = repository.uwb_fingerprints(session, site_id) if format != "uji" else []
+    name = f"{site_id}-fingerprints{formats.SUFFIXES[format]}"
+    return StreamingResponse(formats.write(format, wifi, uwb, doc, origin=_origin(origin)),
+                             media_type=formats.MEDIA_TYPES[format],
+                             headers={"Content-Disposition": f'attachment; filename="{name}"'})
 
 
 @router.delete("", status_code=204, responses=errors_for(401, 403, 404, 422, 503))

@@ -56,6 +56,9 @@ class SurveySummary(BaseModel):
     uwb_fingerprints: int
     wifi_by_floor: dict[str, int]
     uwb_by_zone: dict[str, int]
+    added: int | None = Field(default=None, description="Lines this import stored (imports only).")
+    skipped: dict[str, int] = Field(default_factory=dict,
+                                    description="Rows left out on purpose, by reason (e.g. scans that heard no AP).")
 
 
 class SurveyStart(BaseModel):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable, Iterable
 
 from pydantic import TypeAdapter, ValidationError
@@ -12,10 +13,12 @@ from app.deployment.schemas import DeploymentDocument
 from app.deployment.service import export_document
 from app.errors import LocusError, validation_errors
 from app.survey import repository
+from app.survey.formats import SurveyFile
 from app.survey.schemas import SurveySummary, UwbFingerprintIn, WifiFingerprintIn
 
 _line_adapter = TypeAdapter(WifiFingerprintIn | UwbFingerprintIn)
 SURVEY_KINDS = ("wifi_fingerprint", "uwb_fingerprint")
+_INDEX = re.compile(r"^\[(\d+)\]")
 
 
 def parse_lines(lines: Iterable[dict], doc: DeploymentDocument) -> tuple[list[dict], list[dict], list[dict]]:
@@ -83,17 +86,30 @@ def _ranges_vector(ranges, index_of: dict[str, int]) -> tuple[list[float], tuple
     return vector, None
 
 
+def _relabel(errors: list[dict], where: Callable[[int], str]) -> list[dict]:
+    """Field paths ``[i].x`` renamed after where line ``i`` came from (``line 7.x``, ``row 3.x``)."""
+    for error in errors:
+        found = _INDEX.match(error["field"])
+        if found:
+            error["field"] = where(int(found.group(1))) + error["field"][found.end():]
+    return errors
+
+
 def import_lines(
     session: Session,
     site_id: str,
     lines: Iterable[dict],
     *,
     progress: Callable[[int], None] | None = None,
+    where: Callable[[int], str] | None = None,
+    skipped: dict[str, int] | None = None,
 ) -> SurveySummary:
+    """Validate ``lines`` against the site's deployment and store every one, or none (a 422
+    naming each bad line, by ``where`` it came from when given)."""
     doc = export_document(session, site_id)
     wifi_rows, uwb_rows, errors = parse_lines(lines, doc)
     if errors:
-        raise LocusError.from_errors(errors)
+        raise LocusError.from_errors(_relabel(errors, where) if where else errors)
     if not (wifi_rows or uwb_rows):
         raise LocusError("no survey lines given", field="body")
     chunk = 2000
@@ -106,7 +122,16 @@ def import_lines(
         if progress:
             progress(len(wifi_rows) + min(start + chunk, len(uwb_rows)))
     deployment_repository.bump_version(session, site_id)
-    return summary(session, site_id)
+    result = summary(session, site_id)
+    result.added = len(wifi_rows) + len(uwb_rows)
+    result.skipped = dict(skipped or {})
+    return result
+
+
+def import_file(session: Session, site_id: str, survey: SurveyFile, *,
+                progress: Callable[[int], None] | None = None) -> SurveySummary:
+    """Store a survey file's lines (:func:`app.survey.formats.read`), all or none."""
+    return import_lines(session, site_id, survey.lines, progress=progress, where=survey.where, skipped=survey.skipped)
 
 
 def summary(session: Session, site_id: str) -> SurveySummary:

@@ -49,7 +49,7 @@ def test_a_bad_range_names_its_line_and_nothing_is_stored(client, site_id):
                "ranges": ranges_for(doc, 2.0, 3.0) + [{"anchor_id": "A99", "distance_m": 2.0}]}
     r = post_lines(client, site_id, [good, unknown])
     assert r.status_code == 422
-    assert "[1].ranges[4].anchor_id" in r.text and "A99" in r.text
+    assert "line 2.ranges[4].anchor_id" in r.text and "A99" in r.text
     assert client.get(f"/api/v1/sites/{site_id}/fingerprints").json()["uwb_fingerprints"] == 0
 
 
@@ -111,3 +111,55 @@ def test_a_server_with_window_svms_locates_as_locus_eval_does(database_url, site
     for tag, fix in expected.items():
         assert served[tag]["nlos_anchors"] == fix.nlos_anchors
         assert (served[tag]["x_m"], served[tag]["y_m"]) == pytest.approx((fix.x_m, fix.y_m), abs=1e-3)
+
+
+def test_fingerprints_export_in_every_format_and_import_back_as_csv(client, site_id, live_server):
+    doc = _setup(client, site_id)
+    lines = [
+        {"kind": "wifi_fingerprint", "floor": "f0", "x_m": 2.0, "y_m": 3.0, "rp_id": "p1", "rss": rss_for(doc, 2.0, 3.0)},
+        {"kind": "uwb_fingerprint", "zone": "west", "distances_m": [3.0, 4.0, 0.0, 6.0], "x_m": 2.0, "y_m": 3.0},
+    ]
+    assert post_lines(client, site_id, lines).status_code == 200
+    base = f"/api/v1/sites/{site_id}/fingerprints"
+    read = {"Authorization": f"Bearer {live_server.key('read')}"}
+    exported = {}
+    for fmt in ("jsonl", "csv", "uji"):
+        r = httpx.get(f"{live_server.base_url}{base}/export", params={"format": fmt}, headers=read)
+        assert r.status_code == 200, r.text
+        assert f'filename="{site_id}-fingerprints' in r.headers["content-disposition"]
+        exported[fmt] = r.content
+    assert [json.loads(line) for line in exported["jsonl"].splitlines()] == lines
+    assert exported["uji"].count(b"\n") == 2  # header and the one WiFi row: distances have no place there
+    other = f"{site_id}-copy"
+    copy = square_room_deployment(other)
+    assert client.put(f"/api/v1/sites/{other}/deployment", json=copy).status_code == 200
+    r = client.post(f"/api/v1/sites/{other}/fingerprints", content=exported["csv"],
+                    headers={"Content-Type": "text/csv"})
+    assert r.status_code == 200, r.text
+    assert (r.json()["added"], r.json()["wifi_fingerprints"], r.json()["uwb_fingerprints"]) == (2, 1, 1)
+    again = client.get(f"/api/v1/sites/{other}/fingerprints/export").content
+    assert [json.loads(line) for line in again.splitlines()] == lines
+    r = client.post(f"/api/v1/sites/{other}/fingerprints", content=exported["uji"], params={"format": "uji"},
+                    headers={"Content-Type": "text/csv"})
+    assert r.status_code == 200 and r.json()["wifi_fingerprints"] == 2
+
+
+def test_a_bad_csv_row_is_named_and_nothing_is_stored(client, site_id):
+    _setup(client, site_id)
+    body = ("kind,floor,zone,x_m,y_m,range_m:A1,range_m:A2\n"
+            "uwb_fingerprint,,west,,,3.0,4.0\n"
+            "uwb_fingerprint,,north,,,3.0,4.0\n")
+    r = client.post(f"/api/v1/sites/{site_id}/fingerprints", content=body, headers={"Content-Type": "text/csv"})
+    assert r.status_code == 422
+    assert r.json()["errors"] == [{"field": "row 3.zone", "message": "unknown zone 'north'"}]
+    assert client.get(f"/api/v1/sites/{site_id}/fingerprints").json()["uwb_fingerprints"] == 0
+    r = client.post(f"/api/v1/sites/{site_id}/fingerprints", content=b"just words\n",
+                    headers={"Content-Type": "text/csv"})
+    assert r.status_code == 400 and "cannot tell the format" in r.json()["detail"]
+
+
+def test_export_of_an_unknown_site_or_format_is_a_4xx(client, site_id):
+    _setup(client, site_id)
+    assert client.get("/api/v1/sites/nowhere/fingerprints/export").status_code == 404
+    r = client.get(f"/api/v1/sites/{site_id}/fingerprints/export", params={"format": "xlsx"})
+    assert r.status_code == 422 and "format" in r.text

@@ -448,6 +448,7 @@ def cmd_dataset_convert(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from app.calibration.cli import add_commands as add_anchor_commands
     from app.survey.cli import add_commands as add_survey_commands
+    from app.training.cli import add_version_commands as add_model_version_commands
     from app.config import NLOS_CLASSIFIERS
 
     parser = argparse.ArgumentParser(prog="locus", description=__doc__)
@@ -542,6 +543,7 @@ def build_parser() -> argparse.ArgumentParser:
     status.add_argument("--wait", type=float, default=None, metavar="S", help="wait up to S seconds while training")
     status.add_argument("--json", action="store_true")
     status.set_defaults(func=cmd_model_status)
+    add_model_version_commands(model)
 
     ds = sub.add_parser("dataset", help="real data sets").add_subparsers(dest="action", required=True)
     conv = ds.add_parser("convert", help="write deployment.json, train.jsonl and test.jsonl")

@@ -238,6 +238,14 @@ CASES = [
     ("calibrate-no-pins", "POST", f"{ITEMS}/anchors/calibrate", {"json": {"pinned": []}}, 422, "pinned"),
     ("calibrate-text", "POST", f"{ITEMS}/anchors/calibrate", {"content": b"{}", "headers": {"content-type": "text/plain"}},
      415, "content-type"),
+    # ---- model versions and efficacy
+    ("model-version-zero", "GET", f"{ITEMS}/models/versions/0", {}, 422, "number"),
+    ("model-version-huge", "POST", f"{ITEMS}/models/versions/{10**30}/restore", {}, 422, "number"),
+    ("model-version-unknown", "POST", f"{ITEMS}/models/versions/7/restore", {}, 404, "model version 7"),
+    ("model-compare-missing", "GET", f"{ITEMS}/models/compare", {"params": {"a": 1}}, 422, "b"),
+    ("model-compare-text", "GET", f"{ITEMS}/models/compare", {"params": {"a": "one", "b": 2}}, 422, "a"),
+    ("efficacy-unknown-site", "GET", "/api/v1/sites/nowhere/efficacy", {}, 404, "nowhere"),
+    ("efficacy-bad-plot", "GET", f"{ITEMS}/efficacy/pie.png", {}, 422, "plot"),
     # ---- keys
     ("key-bad-scope", "POST", "/api/v1/keys", {"json": {"name": "k1", "scope": "root"}}, 422, "scope"),
     ("key-bad-name", "POST", "/api/v1/keys", {"json": {"name": "k 1", "scope": "read"}}, 422, "name"),

@@ -44,7 +44,7 @@ def test_every_body_answer_and_error_is_in_the_schema(client):
         for method, operation in operations.items():
             where = f"{method.upper()} {path}"
             responses = operation["responses"]
-            if method in ("post", "put", "patch") and not path.endswith(("/pause", "/resume", "/stop")):
+            if method in ("post", "put", "patch") and not path.endswith(("/pause", "/resume", "/stop", "/restore")):
                 assert "requestBody" in operation, where
                 assert {"400", "413", "415", "422"} <= set(responses), where
             assert "500" in responses, where

@@ -33,6 +33,12 @@ class SiteSource(Protocol):
     def survey(self, site_id: str) -> tuple[list[dict], list[dict]]:
         """(WiFi rows, UWB rows) as ``SiteModel.wifi_survey`` / ``floor_survey`` read them."""
 
+    # Optional (model versions, :mod:`app.training.versions`): a source without them fits
+    # every site version itself and keeps nothing.
+    # def record_fit(self, site_id, trained) -> int | None   store a fit; its version number
+    # def live_version(self, site_id, site_version) -> int | None   the version serving it
+    # def load_version(self, site_id, number) -> TrainedModels | None
+
 
 class SiteCache:
     def __init__(self, source: SiteSource, *, settings, recheck_s: float = 1.0, trainer: Trainer | None = None,
@@ -89,8 +95,29 @@ class SiteCache:
             model.trained = previous  # serves until the new fit swaps in
             if previous.site_version == model.version and methods <= previous.methods:
                 return model
+        stored = self._live_version(model, previous)
+        if stored is not None and stored.geometry_key == model.geometry_key() and methods <= stored.methods:
+            model.trained = stored  # fitted (or restored) for this version by some process: serve it
+            self._trained[site_id] = stored
+            return model
         self._schedule(model, methods)
         return model
+
+    def _live_version(self, model: SiteModel, previous: TrainedModels | None) -> TrainedModels | None:
+        """The recorded version that serves ``model``'s site version, if any (reusing the one in
+        memory when it is that version)."""
+        live_version = getattr(self._source, "live_version", None)
+        if live_version is None:
+            return None
+        number = live_version(model.site_id, model.version)
+        if number is None:
+            return None
+        if previous is not None and previous.number == number:
+            return previous
+        trained = self._source.load_version(model.site_id, number)
+        if trained is not None:
+            self.trainer.serving(model.site_id, trained)
+        return trained
 
     def _methods(self, model: SiteModel) -> frozenset[str]:
         return frozenset({self._settings.method, model.method or self._settings.method})
@@ -102,10 +129,17 @@ class SiteCache:
             wifi, uwb = self._source.survey(model.site_id)
             return train_site(model, wifi, uwb, settings=settings, methods=methods)
 
-        def install(trained: TrainedModels) -> None:
+        def install(trained: TrainedModels) -> TrainedModels:
+            record_fit = getattr(self._source, "record_fit", None)
+            if record_fit is not None:
+                try:
+                    trained = replace(trained, number=record_fit(model.site_id, trained))
+                except self._unavailable:  # serve it anyway; the next fit is recorded
+                    pass
             model.trained = trained  # one assignment: the engine sees old or new, whole
             with self._lock:
                 self._trained[model.site_id] = trained
+            return trained
 
         self.trainer.submit(model, job, install)
 

@@ -10,6 +10,7 @@ that raises leaves the previous models serving and its reason in the status.
 
 from __future__ import annotations
 
+import hashlib
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -48,6 +49,71 @@ class TrainedModels:
     methods: frozenset[str]
     fitted_at: float
     info: Mapping = field(default_factory=dict)
+    number: int | None = None  # its model version once recorded (issue 12), else None
+
+
+def geometry_digest(geometry_key: tuple) -> str:
+    """A short stable digest of :meth:`SiteModel.geometry_key`: stored with each model version,
+    so that a version is only ever restored onto the anchor layout it was fitted for."""
+    return hashlib.sha256(repr(geometry_key).encode()).hexdigest()[:40]
+
+
+def _plain(value, *, max_items: int = 64):
+    """``value`` as JSON (floats rounded to 4 decimals; arrays longer than ``max_items`` left out)."""
+    if isinstance(value, np.ndarray):
+        return None if value.size > max_items else _plain(value.tolist())
+    if isinstance(value, Mapping):
+        out = {str(k): _plain(v) for k, v in value.items()}
+        return {k: v for k, v in out.items() if v is not None}
+    if isinstance(value, (list, tuple)):
+        return None if len(value) > max_items else [_plain(v) for v in value]
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return round(float(value), 4) if np.isfinite(value) else None
+    return value if isinstance(value, str) or value is None else str(value)
+
+
+def fit_figures(trained: TrainedModels) -> dict:
+    """The cross-validated figures of one fit, per estimator (as JSON): the WiFi kNN's grouped
+    cross-validation choice and error, the RP classifiers' out-of-fold RP accuracy (seed 001
+    eq. 1) and position error, FAUL's chosen VDM neighbours with their cross-validated mean
+    distance error and its database sizes, the window SVMs and seed 001's tau."""
+    figures: dict = {}
+    for (name, floor_id), estimator in sorted(trained.estimators.items(), key=lambda kv: (kv[0][0], kv[0][1] or "")):
+        entry: dict = {}
+        selection = getattr(estimator, "selection_", None)
+        if isinstance(selection, Mapping):
+            entry["selection"] = _plain({k: v for k, v in selection.items() if k != "candidates"})
+        out_of_fold = getattr(estimator, "out_of_fold_", None)
+        if isinstance(out_of_fold, Mapping) and "predicted" in out_of_fold:
+            predicted = np.asarray(out_of_fold["predicted"], dtype=object)
+            truth = np.asarray(estimator.scan_rp_ids_, dtype=object)
+            entry["rp_accuracy_out_of_fold"] = _plain(float(np.mean(predicted == truth)))
+            if "position_m" in out_of_fold:
+                error_m = np.linalg.norm(np.asarray(out_of_fold["position_m"])[:, :2]
+                                         - np.asarray(estimator.scan_positions_m_)[:, :2], axis=1)
+                entry["mean_error_m_out_of_fold"] = _plain(float(np.nanmean(error_m)))
+            entry["scans"] = int(truth.size)
+        for inner in (estimator, getattr(estimator, "faul_", None)):
+            if inner is not None and getattr(inner, "vdm_neighbors_", None) is not None:
+                cv = np.asarray(getattr(inner, "vdm_cv_mde_m_", []), dtype=float)
+                entry["vdm_neighbors"] = int(inner.vdm_neighbors_)
+                if np.isfinite(cv).any():
+                    entry["vdm_cv_mean_distance_error_m"] = _plain(float(np.nanmin(cv)))
+                entry["distance_fingerprints"] = int(inner.distance_db_m_.shape[0])
+                entry["zone_fingerprints"] = int(inner.zone_db_zones_.size)
+        figures[name if floor_id is None else f"{name}@{floor_id}"] = entry
+    if trained.info.get("window_svm"):
+        figures["window_svm"] = _plain(trained.info["window_svm"])
+    if trained.selection_tau:
+        figures["selection_tau"] = _plain({k: v for k, v in trained.selection_tau.items() if k != "curve"})
+    for key, value in trained.info.items():
+        if key not in ("window_svm", "wifi_selection"):
+            figures[key] = _plain(value)
+    return figures
 
 
 def survey_estimators(methods: Iterable[str]) -> list[str]:
@@ -217,6 +283,14 @@ class ModelStatus:
     serving_version: int | None = None
     survey_lines: dict = field(default_factory=lambda: {"wifi": 0, "uwb": 0})
     methods: list[str] = field(default_factory=list)
+    model_version: int | None = None  # the recorded version that serves (issue 12)
+
+    def serve(self, trained: TrainedModels) -> None:
+        self.state, self.fitted_at, self.reason = "ready", trained.fitted_at, None
+        self.serving_version = trained.site_version
+        self.survey_lines = dict(trained.survey_lines)
+        self.methods = sorted(trained.methods)
+        self.model_version = trained.number
 
     def to_dict(self, site_id: str) -> dict:
         from datetime import datetime, timezone
@@ -224,7 +298,7 @@ class ModelStatus:
         fitted = None if self.fitted_at is None else datetime.fromtimestamp(self.fitted_at, timezone.utc).isoformat()
         return {"site_id": site_id, "status": self.state, "version": self.version, "reason": self.reason,
                 "fitted_at": fitted, "serving_version": self.serving_version, "survey_lines": dict(self.survey_lines),
-                "methods": list(self.methods)}
+                "methods": list(self.methods), "model_version": self.model_version}
 
 
 class Trainer:
@@ -241,8 +315,15 @@ class Trainer:
         with self._lock:
             return self._status.setdefault(site_id, ModelStatus())
 
+    def serving(self, site_id: str, trained: TrainedModels) -> None:
+        """``trained`` serves the site without a fit here (a version recorded or restored elsewhere)."""
+        status = self.status(site_id)
+        with self._lock:
+            status.version = trained.site_version
+            status.serve(trained)
+
     def submit(self, site: SiteModel, job: Callable[[], TrainedModels | None],
-               install: Callable[[TrainedModels], None]) -> Future:
+               install: Callable[[TrainedModels], TrainedModels]) -> Future:
         status = self.status(site.site_id)
         with self._lock:
             status.state, status.version, status.reason = "training", site.version, None
@@ -258,12 +339,9 @@ class Trainer:
             with self._lock:
                 stale = status.version != site.version
             if trained is not None and not stale:
-                install(trained)
+                trained = install(trained)
                 with self._lock:
-                    status.state, status.fitted_at = "ready", trained.fitted_at
-                    status.serving_version = trained.site_version
-                    status.survey_lines = dict(trained.survey_lines)
-                    status.methods = sorted(trained.methods)
+                    status.serve(trained)
             elif trained is None and not stale:
                 with self._lock:
                     status.state = "none"

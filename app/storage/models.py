@@ -245,6 +245,34 @@ class SurveySession(Base):
     stop_reason: Mapped[str | None] = mapped_column(String(32))
 
 
+class ModelVersion(Base):
+    """One fit of a site's survey models (issue 12): what it was fitted on, its cross-validated
+    figures and the fitted models themselves (a zlib-compressed pickle, kept for the newest
+    versions so that an earlier one can be restored). ``live_for_version`` is the site version
+    this fit serves; at most one row per site has it set, and moving it is the atomic switch."""
+
+    __tablename__ = "model_versions"
+    __table_args__ = (
+        UniqueConstraint("site_id", "number"),
+        Index("ix_model_versions_live", "site_id", unique=True, postgresql_where=text("live_for_version IS NOT NULL"),
+              sqlite_where=text("live_for_version IS NOT NULL")),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    site_id: Mapped[str] = mapped_column(String(64), _site_fk())
+    number: Mapped[int] = mapped_column(Integer)
+    site_version: Mapped[int] = mapped_column(Integer)
+    live_for_version: Mapped[int | None] = mapped_column(Integer)
+    geometry: Mapped[str] = mapped_column(String(64))  # a digest of the anchor layout it was fitted for
+    methods: Mapped[list] = mapped_column()
+    survey_lines: Mapped[dict] = mapped_column()
+    figures: Mapped[dict] = mapped_column()
+    fitted_at: Mapped[datetime] = mapped_column()
+    restored_at: Mapped[datetime | None] = mapped_column()
+    models: Mapped[bytes | None] = mapped_column(LargeBinary)
+    models_bytes: Mapped[int] = mapped_column(Integer, default=0)
+
+
 class UwbMeasurement(Base):
     """One UWB report as received: its ranges with diagnostics, or a FAUL distance vector."""
 

@@ -103,6 +103,50 @@ def cmd_list(args: argparse.Namespace) -> int:
     return 0
 
 
+def describe_efficacy(figures: dict) -> str:
+    """The efficacy figures (``GET .../efficacy``) as a few lines a reader checks."""
+    lines = [f"site {figures['site_id']}: {figures['survey_lines']['wifi']} WiFi and "
+             f"{figures['survey_lines']['uwb']} UWB survey lines"]
+    holdout = figures["wifi_holdout"]
+    if holdout:
+        lines.append(f"WiFi hold-out ({holdout['positions_held_out']} of {holdout['positions']} positions kept out): "
+                     f"mean {holdout['mean_error_m']} m, median {holdout['median_error_m']} m, "
+                     f"p90 {holdout['p90_error_m']} m, floors {holdout['floor_hit_rate']}")
+    if figures["rp_accuracy"]["points"]:
+        lines.append(f"accuracy per reference point (seed 001 eq. 1, kNN): mean {figures['rp_accuracy']['mean']} "
+                     f"over {len(figures['rp_accuracy']['points'])} points")
+    if figures["zone_identification"]:
+        lines.append("zone identification by density: " + ", ".join(
+            f"{c['accuracy']:.3f} at {c['density_per_m2']:g}/m2" for c in figures["zone_identification"]))
+    for zone in figures["zone_density"]:
+        lines.append(f"  zone {zone['zone']}: {zone['fingerprints']} fingerprints, {zone['density_per_m2']} per m2")
+    lines += [f"warning: {w}" for w in figures["warnings"]]
+    return "\n".join(lines)
+
+
+def cmd_efficacy(args: argparse.Namespace) -> int:
+    from app.survey.efficacy_plots import PLOTS
+
+    try:
+        with Client(args.url, args.key, timeout_s=600.0) as client:
+            print(f"measuring site {args.site}'s survey ...", file=sys.stderr)
+            figures = client.get(f"/api/v1/sites/{args.site}/efficacy")
+            written = []
+            if args.plots:
+                out = Path(args.plots)
+                out.mkdir(parents=True, exist_ok=True)
+                for name in PLOTS:
+                    path = out / f"{args.site}-{name}.png"
+                    path.write_bytes(client.request("GET", f"/api/v1/sites/{args.site}/efficacy/{name}.png").content)
+                    written.append(str(path))
+    except ApiError as exc:
+        return _fail("survey efficacy", str(exc))
+    print(json.dumps(figures) if args.json else describe_efficacy(figures))
+    for path in written:
+        print(f"wrote {path}", file=sys.stderr)
+    return 0
+
+
 def cmd_status(args: argparse.Namespace) -> int:
     try:
         with _client(args) as client:
@@ -283,6 +327,13 @@ def add_commands(sub) -> None:
         p.add_argument("session", type=int)
         server(p, "admin")
         p.set_defaults(func=cmd_action)
+
+    efficacy = survey.add_parser("efficacy", help="how good the site's survey is: hold-out accuracy, accuracy per "
+                                                 "reference point, zone identification by density, density per zone")
+    efficacy.add_argument("site")
+    efficacy.add_argument("--plots", default=None, metavar="DIR", help="also write the four plots (PNG) here")
+    server(efficacy, "read")
+    efficacy.set_defaults(func=cmd_efficacy)
 
     fp = sub.add_parser("fingerprints", help="survey files in and out").add_subparsers(dest="action", required=True)
     imp = fp.add_parser("import", help="fingerprints from JSON Lines, CSV or UJIIndoorLoc's layout (or its zip)")

@@ -157,3 +157,49 @@ def _action(action: str):
 for _name in ("pause", "resume", "stop"):
     surveys.add_api_route(f"/{{session_id}}/{_name}", _action(_name), methods=["POST"], response_model=SurveySessionOut,
                           responses=errors_for(401, 403, 404, 409, 422, 503))
+
+
+# Efficacy (issue 12 item 4) -------------------------------------------------------------------
+
+efficacy_router = APIRouter(prefix="/api/v1/sites/{site_id}/efficacy", tags=["survey"])
+_EFFICACY_CACHE: dict[str, tuple[int, dict]] = {}  # site id -> (site version, figures), per worker
+_EFFICACY_LOCK = __import__("threading").Lock()
+
+
+def _efficacy(services, site_id: str) -> dict:
+    from app.survey.efficacy import site_efficacy
+
+    with services.db.unit_of_work(timeout_s=IMPORT_TIMEOUT_S) as session:
+        version = require_site(session, site_id).version
+        cached = _EFFICACY_CACHE.get(site_id)
+        if cached is not None and cached[0] == version:
+            return cached[1]
+        doc = export_document(session, site_id).dump()
+        wifi = repository.wifi_fingerprints(session, site_id)
+        uwb = repository.uwb_fingerprints(session, site_id)
+    with _EFFICACY_LOCK:  # one evaluation at a time per worker: it is CPU work
+        figures = site_efficacy(doc, wifi, uwb, settings=services.settings)
+        figures["site_version"] = version
+        _EFFICACY_CACHE[site_id] = (version, figures)
+    return figures
+
+
+@efficacy_router.get("", responses=errors_for(401, 403, 404, 422, 503))
+async def site_efficacy_figures(site_id: SiteId, services: ServicesDep, principal: ReadKey) -> dict:
+    """How good the site's survey is: ``wifi_holdout`` (a fifth of the surveyed positions kept
+    out and replayed), ``rp_accuracy`` per reference point (seed 001 eq. 1),
+    ``zone_identification`` against fingerprint density (seed 000 Fig. 7), ``zone_density``
+    per zone, and ``warnings``. Computed once per site version (seconds for a large survey)."""
+    return await run_in_threadpool(_efficacy, services, site_id)
+
+
+@efficacy_router.get("/{plot}.png", responses={**errors_for(401, 403, 404, 422, 503),
+                                               200: {"content": {"image/png": {}}, "description": "the plot"}})
+async def site_efficacy_plot(site_id: SiteId, plot: Literal["holdout_cdf", "rp_accuracy", "zone_identification",
+                                                           "zone_density"],
+                             services: ServicesDep, principal: ReadKey) -> Response:
+    from app.survey.efficacy_plots import plot as draw
+
+    figures = await run_in_threadpool(_efficacy, services, site_id)
+    png = await run_in_threadpool(draw, figures, plot)
+    return Response(content=png, media_type="image/png")

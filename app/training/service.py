@@ -6,6 +6,7 @@ from __future__ import annotations
 from app.deployment import repository as deployment_repository
 from app.storage.db import Database
 from app.survey import repository as survey_repository
+from app.training import versions
 
 
 class DatabaseSource:
@@ -32,3 +33,17 @@ class DatabaseSource:
         with self._db.unit_of_work(timeout_s=300.0) as session:
             return (survey_repository.wifi_fingerprints(session, site_id),
                     survey_repository.uwb_fingerprints(session, site_id))
+
+    # Model versions (issue 12): a fit recorded by the process that made it, found by the others.
+
+    def record_fit(self, site_id: str, trained) -> int | None:
+        with self._db.unit_of_work(timeout_s=120.0) as session:
+            return versions.record(session, site_id, trained)
+
+    def live_version(self, site_id: str, site_version: int) -> int | None:
+        with self._db.unit_of_work() as session:
+            return versions.live_number(session, site_id, site_version)
+
+    def load_version(self, site_id: str, number: int):
+        with self._db.unit_of_work(timeout_s=120.0) as session:
+            return versions.load(session, site_id, number)

@@ -124,6 +124,16 @@ class Settings(BaseSettings):
         description="Zone events: a change of zone counts once the tag has stayed for this long (report time); "
                     "per site in its settings.",
     )
+    faul_online_updates: bool = Field(
+        default=False,
+        description="FAUL online updates (seed 000 §4.3): a located distance vector holding all three LOS-set "
+                    "distances of its zone joins the zone's distance database; per site in its settings.",
+    )
+    faul_online_max_per_zone: int = Field(
+        default=2000, ge=1, le=1_000_000,
+        description="Online fingerprints kept per zone; past it a new one replaces one from the most crowded part "
+                    "of the zone, so coverage stays even; per site in its settings.",
+    )
     occupancy_stale_s: float = Field(
         default=60.0, gt=0.0, description="Zone occupancy counts tags with a fix in the last this many seconds.",
     )

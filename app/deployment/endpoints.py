@@ -79,6 +79,12 @@ class SiteSettingsIn(BaseModel):
     zone_dwell_s: float | None = Field(
         default=None, ge=0.0, le=3600.0, allow_inf_nan=False,
         description="Zone events: how long a tag must stay for an enter or exit to count; null = LOCUS_ZONE_DWELL_S.")
+    faul_online_updates: bool | None = Field(
+        default=None, description="FAUL online updates (seed 000 §4.3) for this site; null = LOCUS_FAUL_ONLINE_UPDATES "
+                                  "(off by default).")
+    faul_online_max_per_zone: int | None = Field(
+        default=None, ge=1, le=1_000_000,
+        description="Online fingerprints kept per zone; null = LOCUS_FAUL_ONLINE_MAX_PER_ZONE.")
 
 
 class SiteSettingsOut(BaseModel):
@@ -86,10 +92,14 @@ class SiteSettingsOut(BaseModel):
     nlos_classifier: str | None
     zone_margin_m: float | None
     zone_dwell_s: float | None
+    faul_online_updates: bool | None
+    faul_online_max_per_zone: int | None
     effective_method: str
     effective_nlos_classifier: str
     effective_zone_margin_m: float
     effective_zone_dwell_s: float
+    effective_faul_online_updates: bool
+    effective_faul_online_max_per_zone: int
 
 
 _ADAPTERS = {name: TypeAdapter(model) for name, (model, _) in COLLECTIONS.items()}

@@ -208,7 +208,8 @@ def put_floorplan(session: Session, site_id: str, floor_id: str, content_type: s
 
 
 #: The per-site settings (each None = the server's LOCUS_<NAME>).
-SITE_SETTINGS = ("method", "nlos_classifier", "zone_margin_m", "zone_dwell_s")
+SITE_SETTINGS = ("method", "nlos_classifier", "zone_margin_m", "zone_dwell_s", "faul_online_updates",
+                 "faul_online_max_per_zone")
 
 
 def site_settings(session: Session, site_id: str) -> dict:

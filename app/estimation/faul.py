@@ -470,12 +470,21 @@ class Faul:
         self._check_fitted()
         d = _as_distances(distances_m, self.anchor_positions_m_.shape[0])
         z = _as_zone_labels(zones, d.shape[0], self.n_zones_, allow_none=True, name="zones")
-        keep = z >= 0
-        full = np.zeros_like(keep)
-        rows = np.flatnonzero(keep)
-        full[rows] = np.isfinite(d[rows[:, None], self.los_sets_[z[rows]]]).all(axis=1)
+        full = self.holds_los_set(d, z)
         if full.any():
             self._append(d[full], z[full])
+
+    def holds_los_set(self, distances_m: np.ndarray, zones: np.ndarray) -> np.ndarray:
+        """(n,) bool: the vector measures all three LOS-set distances of its zone (seed 000
+        §4.3's condition for an online update); False for zone -1. ``distances_m``: (n, m),
+        0 or NaN = not measured."""
+        self._check_fitted()
+        d = _as_distances(distances_m, self.anchor_positions_m_.shape[0])
+        z = _as_zone_labels(zones, d.shape[0], self.n_zones_, allow_none=True, name="zones")
+        full = np.zeros(d.shape[0], dtype=bool)
+        rows = np.flatnonzero(z >= 0)
+        full[rows] = np.isfinite(d[rows[:, None], self.los_sets_[z[rows]]]).all(axis=1)
+        return full
 
     # ------------------------------------------------------------------ online steps
 

@@ -89,6 +89,9 @@ class EngineSettings:
     # this long (report time). A site's settings may give its own.
     zone_margin_m: float = 0.3
     zone_dwell_s: float = 1.0
+    # FAUL online updates (seed 000 §4.3), per site in its settings: off unless asked for.
+    faul_online_updates: bool = False
+    faul_online_max_per_zone: int = 2000
     tracker: TrackerSettings = field(default_factory=TrackerSettings)
 
     def __post_init__(self):
@@ -125,6 +128,8 @@ class EngineSettings:
             tag_idle_s=settings.tag_idle_s,
             zone_margin_m=settings.zone_margin_m,
             zone_dwell_s=settings.zone_dwell_s,
+            faul_online_updates=settings.faul_online_updates,
+            faul_online_max_per_zone=settings.faul_online_max_per_zone,
         )
 
 
@@ -151,6 +156,22 @@ class LocateResult:
     report_indices: list[int] = field(default_factory=list)
     # Per report in the batch: None when it gave a fix, else why not.
     reasons: list[str | None] = field(default_factory=list)
+    # FAUL online updates (seed 000 §4.3) of sites that have them on: one per report whose
+    # distance vector holds all three LOS-set distances of the zone FAUL identified.
+    online_fingerprints: list[OnlineFingerprint] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class OnlineFingerprint:
+    """A located report's distance vector for its zone's distance database (seed 000 §4.3)."""
+
+    report_index: int  # in the batch
+    site_id: str
+    zone_id: str
+    distances_m: list[float]  # element i = the anchor with index i, 0 = not measured (CONTRACT §5)
+    x_m: float  # where the report was located
+    y_m: float
+    max_per_zone: int
 
 
 def window_screen(svm: WindowStatisticsSvm, floor: FloorModel, ranges_m: np.ndarray, cells, windows):
@@ -187,6 +208,7 @@ class _Rows:
         self.los_only = np.zeros(n, dtype=bool)
         self.los_count = np.zeros(n, dtype=np.int64)
         self.quality: dict[str, np.ndarray] = {}
+        self.online: list[OnlineFingerprint] = []
 
     def fail(self, rows, reason: str) -> None:
         self.ok[rows] = False
@@ -329,6 +351,8 @@ class Engine:
                 merged.unfixed[reason] = merged.unfixed.get(reason, 0) + count
             for k, reason in enumerate(part.reasons):
                 merged.reasons[indices[k]] = reason
+            merged.online_fingerprints += [replace(f, report_index=indices[f.report_index])
+                                           for f in part.online_fingerprints]
         placed.sort(key=lambda item: item[0])
         merged.report_indices = [i for i, _ in placed]
         merged.fixes = [fix for _, fix in placed]
@@ -490,6 +514,39 @@ class MethodEngine:
             inputs = RangeBatch(r_f, rx_dbm[local][:, cols], fp_dbm[local][:, cols], heights[local], p_window)
             est = self._chain(model, floor_id, inputs, raw_ranges=ranges[local][:, cols])
             rows.put(index[local], est, floor=floor_id, column_ids=floor.anchor_ids, heights=heights[local])
+            if self._online_updates(model):
+                self._online(model, floor, index[local], ranges[local][:, cols], heights[local], rows)
+
+    def _online_updates(self, model: SiteModel) -> bool:
+        on = model.faul_online_updates
+        return (self.settings.faul_online_updates if on is None else on) and "faul" in self.spec.uwb
+
+    def _online(self, model: SiteModel, floor: FloorModel, index: np.ndarray, ranges_m: np.ndarray,
+                heights: np.ndarray, rows: _Rows) -> None:
+        """Seed 000 §4.3: the vectors of this floor's reports that hold all three LOS-set
+        distances of the zone FAUL's vote (eq. 3) puts them in, for the distance database."""
+        locator = self._estimator(model, "faul", floor.id)
+        faul = getattr(locator, "faul_", None)
+        if faul is None:
+            return
+        measured = np.nan_to_num(ranges_m, nan=0.0)
+        zones = faul.identify_zones(measured, tag_height_m=heights)
+        keep = np.flatnonzero(faul.holds_los_set(measured, zones) & rows.ok[index])
+        if not keep.size:
+            return
+        # The zone of each LOS-set row, as the survey arrays number them (SiteModel.floor_survey).
+        with_set = [z for z in floor.zone_ids if len(model.los_sets.get(z, ())) == 3
+                    and all(a in floor.anchor_ids for a in model.los_sets[z])]
+        width = int(floor.anchor_indexes.max()) + 1 if floor.anchor_indexes.size else 0
+        limit = model.faul_online_max_per_zone or self.settings.faul_online_max_per_zone
+        for j in keep.tolist():
+            vector = np.zeros(width)
+            vector[floor.anchor_indexes] = measured[j]
+            i = int(index[j])
+            rows.online.append(OnlineFingerprint(
+                report_index=i, site_id=model.site_id, zone_id=with_set[int(zones[j])],
+                distances_m=[round(float(v), 4) for v in vector], x_m=float(rows.xy[i, 0]), y_m=float(rows.xy[i, 1]),
+                max_per_zone=int(limit)))
 
     def _heights(self, model: SiteModel, batch: list) -> np.ndarray:
         """(n,) each report's tag height: the deployment's, else LOCUS_DEFAULT_TAG_HEIGHT_M."""
@@ -765,6 +822,7 @@ class MethodEngine:
                          rows.method[ok].tolist(), used, nlos, zones, [r.timestamp_s for r in fixed],
                          repeat(computed_at), [qualities[i] for i in picked]))
         result.fixes, result.report_indices = fixes, picked
+        result.online_fingerprints = rows.online
         events = result.events
         for i, fix, zone in zip(picked, fixes, zones):
             state = states[i]

@@ -87,7 +87,9 @@ class SiteCache:
         model = SiteModel.from_deployment(record["deployment"], version=record["version"],
                                           method=record["method"], nlos_classifier=record["nlos_classifier"],
                                           zone_margin_m=record.get("zone_margin_m"),
-                                          zone_dwell_s=record.get("zone_dwell_s"))
+                                          zone_dwell_s=record.get("zone_dwell_s"),
+                                          faul_online_updates=record.get("faul_online_updates"),
+                                          faul_online_max_per_zone=record.get("faul_online_max_per_zone"))
         self._models[site_id] = (model, now)
         previous = self._trained.get(site_id)
         methods = self._methods(model)

@@ -69,12 +69,16 @@ class SiteModel:
     # Zone events: the site's own hysteresis margin and minimum dwell (None: the server's).
     zone_margin_m: float | None = None
     zone_dwell_s: float | None = None
+    # FAUL online updates (seed 000 §4.3): the site's own choice and bound (None: the server's).
+    faul_online_updates: bool | None = None
+    faul_online_max_per_zone: int | None = None
     trained: object | None = None
 
     @classmethod
     def from_deployment(cls, doc: Mapping, *, version: int = 1, method: str | None = None,
                         nlos_classifier: str | None = None, zone_margin_m: float | None = None,
-                        zone_dwell_s: float | None = None) -> SiteModel:
+                        zone_dwell_s: float | None = None, faul_online_updates: bool | None = None,
+                        faul_online_max_per_zone: int | None = None) -> SiteModel:
         """``doc``: the deployment file's JSON form (a validated document's ``dump()``)."""
         floors: dict[str, FloorModel] = {}
         anchor_floor: dict[str, tuple[str, int]] = {}
@@ -110,6 +114,8 @@ class SiteModel:
             nlos_classifier=nlos_classifier,
             zone_margin_m=zone_margin_m,
             zone_dwell_s=zone_dwell_s,
+            faul_online_updates=faul_online_updates,
+            faul_online_max_per_zone=faul_online_max_per_zone,
         )
 
     def geometry_key(self) -> tuple:

@@ -154,7 +154,9 @@ def train_site(site: SiteModel, wifi_rows: list[dict], uwb_rows: list[dict], *, 
     svm = fit_window_svm(site, located, tag_height_m=height, info=info)
     trained = TrainedModels(
         site_version=site.version, geometry_key=site.geometry_key(), estimators=estimators, window_svm=svm,
-        selection_tau=None, survey_lines={"wifi": len(wifi_rows), "uwb": len(uwb_rows)}, methods=methods,
+        selection_tau=None, survey_lines={"wifi": len(wifi_rows), "uwb": len(uwb_rows),
+                                          "uwb_online": sum(1 for r in uwb_rows if r.get("source") == "online")},
+        methods=methods,
         fitted_at=time.time(), info=info,
     )
     if "selection" in methods:
@@ -281,7 +283,7 @@ class ModelStatus:
     reason: str | None = None
     fitted_at: float | None = None
     serving_version: int | None = None
-    survey_lines: dict = field(default_factory=lambda: {"wifi": 0, "uwb": 0})
+    survey_lines: dict = field(default_factory=lambda: {"wifi": 0, "uwb": 0, "uwb_online": 0})
     methods: list[str] = field(default_factory=list)
     model_version: int | None = None  # the recorded version that serves (issue 12)
 

@@ -16,6 +16,10 @@ from app.positions import repository
 from app.storage.db import Database
 from app.storage.writer import GroupWriter
 from app.storage.models import LatestPosition, UwbMeasurement, WifiScan
+from app.survey import repository as survey_repository
+
+#: FAUL online updates added to a site before its models are refitted with them.
+ONLINE_REFIT_ROWS = 100
 
 TABLES = {"uwb": UwbMeasurement, "wifi": WifiScan}
 _FROM_ROW = {"uwb": uwb_report_from_row, "wifi": wifi_report_from_row}
@@ -32,6 +36,7 @@ class DatabaseReportStore:
         self._db = db
         self._site_models = site_models
         self._writer = writer
+        self._online_added: dict[str, int] = {}  # online fingerprints since the site's last refit
 
     def store(self, batch: Sequence[Report], result: LocateResult) -> LocateResult:
         return self._writer.write(lambda connection: self._store(connection, batch, result), size=len(batch))
@@ -62,7 +67,27 @@ class DatabaseReportStore:
             refs.append((report.kind, report.id) if report.id is not None else None)
         kept.events = [e for e in result.events if (e.tag_id, e.timestamp) not in dropped]
         repository.insert_fixes(connection, kept.fixes, refs)
+        if result.online_fingerprints:
+            self._store_online(connection, result, set(kept.report_indices))
         return kept
+
+    def _store_online(self, connection, result: LocateResult, kept: set[int]) -> None:
+        """FAUL online updates (seed 000 §4.3) of the reports whose fixes were stored here, in
+        the same transaction (a report located twice adds nothing twice). Every
+        :data:`ONLINE_REFIT_ROWS` additions to a site bump its version, so that its models are
+        refitted with them and the next model version counts them."""
+        groups: dict[tuple[str, str, int], list[dict]] = {}
+        for f in result.online_fingerprints:
+            if f.report_index in kept:
+                groups.setdefault((f.site_id, f.zone_id, f.max_per_zone), []).append(
+                    {"distances_m": f.distances_m, "x_m": f.x_m, "y_m": f.y_m})
+        for (site_id, zone_id, capacity), rows in groups.items():
+            added = survey_repository.add_online(connection, site_id, zone_id, rows, capacity)
+            total = self._online_added.get(site_id, 0) + added
+            if total >= ONLINE_REFIT_ROWS:
+                survey_repository.bump_site_version(connection, site_id)
+                total = 0
+            self._online_added[site_id] = total
 
     def zone_states(self, tag_ids: set[str]) -> dict[str, tuple[str, str | None, str | None]]:
         """Each tag's last stored zone state: {tag_id: (site_id, occupied zone, floor)}."""

@@ -80,6 +80,9 @@ class SiteSettings(Base):
     # must last to count (None: LOCUS_ZONE_MARGIN_M / LOCUS_ZONE_DWELL_S).
     zone_margin_m: Mapped[float | None] = mapped_column(Float)
     zone_dwell_s: Mapped[float | None] = mapped_column(Float)
+    # FAUL online updates (seed 000 §4.3; None: LOCUS_FAUL_ONLINE_UPDATES / _MAX_PER_ZONE).
+    faul_online_updates: Mapped[bool | None] = mapped_column()
+    faul_online_max_per_zone: Mapped[int | None] = mapped_column(Integer)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
 
 
@@ -200,6 +203,9 @@ class UwbFingerprint(Base):
     y_m: Mapped[float | None] = mapped_column(Float)
     # The report's ranges as given (with samples and powers) when it came in that form.
     ranges: Mapped[list | None] = mapped_column(JSON)
+    # "survey" (uploaded or collected in a session) or "online" (seed 000 §4.3: a located
+    # vector with its zone's whole LOS-set; bounded per zone, replaceable).
+    source: Mapped[str] = mapped_column(String(8), default="survey", server_default="survey")
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 

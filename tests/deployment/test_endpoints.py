@@ -163,7 +163,9 @@ def test_site_settings_choose_the_method_per_site(client, live_server, site_id):
     assert client.get(url).json() == {"method": None, "effective_method": "auto", "nlos_classifier": None,
                                       "effective_nlos_classifier": "rule", "zone_margin_m": None,
                                       "effective_zone_margin_m": 0.3, "zone_dwell_s": None,
-                                      "effective_zone_dwell_s": 1.0}
+                                      "effective_zone_dwell_s": 1.0, "faul_online_updates": None,
+                                      "effective_faul_online_updates": False, "faul_online_max_per_zone": None,
+                                      "effective_faul_online_max_per_zone": 2000}
     bad = client.put(url, json={"method": "telepathy"})
     assert bad.status_code == 422 and "telepathy" in bad.json()["detail"]
     assert client.put(url, json={"method": "lss"}).json()["effective_method"] == "lss"
@@ -182,7 +184,7 @@ def test_site_settings_choose_the_nlos_classifier_per_site(client, site_id):
     assert bad.status_code == 422 and "nlos_classifier" in bad.json()["detail"] and "tea-leaves" in bad.json()["detail"]
     assert client.get(url).json()["nlos_classifier"] is None  # nothing stored
     body = client.put(url, json={"method": "filtered_lss", "nlos_classifier": "window_svm"}).json()
-    assert {k: v for k, v in body.items() if "zone" not in k} == {
+    assert {k: v for k, v in body.items() if "zone" not in k and "faul_online" not in k} == {
         "method": "filtered_lss", "effective_method": "filtered_lss", "nlos_classifier": "window_svm",
         "effective_nlos_classifier": "window_svm"}
     assert client.get(url).json() == body

@@ -69,7 +69,7 @@ def test_locating_goes_on_while_a_site_trains_and_the_new_models_swap_in_whole(g
     GatedLeastSquares.gate.set()
     cache.wait_trained("train", timeout_s=30)
     status = cache.status("train")
-    assert status["status"] == "ready" and status["survey_lines"] == {"wifi": 0, "uwb": 1}
+    assert status["status"] == "ready" and status["survey_lines"] == {"wifi": 0, "uwb": 1, "uwb_online": 0}
     assert status["fitted_at"] is not None and status["serving_version"] == 1
     after = engine.locate([report(doc, 2.0)])
     assert [f.method for f in after.fixes] == ["gated_lss"]
@@ -158,7 +158,7 @@ def test_the_model_status_is_served_and_shown_by_locus(live_server, client, site
     key = ["--key", live_server.admin_key] if live_server.admin_key else []
     assert main(["model", "status", site_id, "--url", live_server.base_url, "--wait", "60", "--json", *key]) == 0
     status = __import__("json").loads(capsys.readouterr().out)
-    assert status["status"] == "ready" and status["survey_lines"] == {"wifi": 81, "uwb": 0}
+    assert status["status"] == "ready" and status["survey_lines"] == {"wifi": 81, "uwb": 0, "uwb_online": 0}
     assert status["serving_version"] == status["site_version"] and "auto" in status["methods"]
     assert main(["model", "status", site_id, "--url", live_server.base_url, *key]) == 0
     assert "81 wifi, 0 uwb" in capsys.readouterr().out

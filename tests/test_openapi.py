@@ -67,9 +67,14 @@ def test_schemathesis_finds_no_server_error_and_no_answer_outside_the_schema(liv
     with httpx.Client(base_url=live_server.base_url, headers=live_server.headers, timeout=30) as c:
         assert c.put(f"/api/v1/sites/{site}/deployment", json=square_room_deployment(site)).status_code == 200
     # The fuzzer's strategies for nested schemas can recurse past Python's default limit while
-    # it describes them (and on CPython 3.11 that can end in a SystemError, gh-106905): it runs
-    # with a deeper limit.
-    launcher = "import sys; sys.setrecursionlimit(20000); from schemathesis.cli import schemathesis as cli; cli()"
+    # it describes them: it runs with a deeper limit. Describing a filter, Hypothesis parses the
+    # lambda's source with ast.parse deep in that recursion, where CPython 3.11.7 raises
+    # "SystemError: AST constructor recursion depth mismatch" (gh-106905, fixed in 3.11.8): the
+    # description (only ever a repr) is the lambda's name instead.
+    launcher = ("import sys; sys.setrecursionlimit(20000); "
+                "import hypothesis.strategies._internal.lazy as lazy; "
+                "lazy.get_pretty_function_description = lambda f: getattr(f, '__qualname__', 'f'); "
+                "from schemathesis.cli import schemathesis as cli; cli()")
     command = [
         sys.executable, "-c", launcher, "run", f"{live_server.base_url}/openapi.json",
         "-H", f"Authorization: Bearer {live_server.admin_key}",

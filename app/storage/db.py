@@ -236,31 +236,73 @@ def make_engine(database_url: str, *, connect_timeout_s: float = 3.0, statement_
     return engine
 
 
-def _serialise_sqlite_writers(engine: Engine) -> None:
-    """Writers of one process take turns on a Python lock before SQLite's own.
+class _WriterTurn:
+    """One SQLite writer at a time within a process, released from whichever thread returns
+    the connection to the pool.
+
+    FastAPI runs a sync endpoint and the teardown of its session dependency on different
+    threadpool threads, so the thread that writes first is often not the one that commits:
+    an ``RLock`` (owned by a thread) then cannot be released and every writer waits forever.
+    The turn belongs to the process's current writing thread and counts its connections, so a
+    thread that writes on a second connection while its first is still open goes ahead (SQLite's
+    own lock orders those two), and any thread can give a turn back. A turn not given back
+    within ``wait_s`` (a connection leaked without being checked in) is overridden with a
+    warning: writers then fall back to SQLite's busy handler instead of waiting forever."""
+
+    def __init__(self, wait_s: float):
+        self._wait_s = wait_s
+        self._free = threading.Condition()
+        self._thread: int | None = None
+        self._count = 0
+
+    def take(self) -> None:
+        me = threading.get_ident()
+        deadline = time.monotonic() + self._wait_s
+        with self._free:
+            while self._count and self._thread != me:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    logger.warning("a SQLite write turn was not given back within %.0f s; going ahead", self._wait_s)
+                    self._count = 0
+                    break
+                self._free.wait(left)
+            self._thread = me
+            self._count += 1
+
+    def give(self) -> None:
+        with self._free:
+            if self._count:
+                self._count -= 1
+            if not self._count:
+                self._thread = None
+                self._free.notify_all()
+
+
+def _serialise_sqlite_writers(engine: Engine, *, wait_s: float = 60.0) -> None:
+    """Writers of one process take turns (:class:`_WriterTurn`) before SQLite's own lock.
 
     SQLite allows one writer at a time; the others wait in its busy handler, which *sleeps*
     (1, 2, 5, 10 ... 100 ms) between tries: with eight request threads writing at once that
-    sleep, not the work, set the pace (112 single-report requests/s measured). Taking a lock
+    sleep, not the work, set the pace (112 single-report requests/s measured). Taking a turn
     in Python first makes the waiting writer wake the moment the previous one is done. The
-    lock is taken just before a transaction's first write (the sqlite3 module begins the
-    transaction there, so earlier reads never hold a stale snapshot) and released when the
+    turn is taken just before a transaction's first write (the sqlite3 module begins the
+    transaction there, so earlier reads never hold a stale snapshot) and given back when the
     connection goes back to the pool, after its commit or rollback. Other processes on the
     same file still meet SQLite's busy handler; several workers on SQLite is not the setup for
     load (PostgreSQL is)."""
-    lock = threading.RLock()
+    turn = _WriterTurn(wait_s)
     writes = ("INSERT", "UPDATE", "DELETE", "REPLAC")
 
     @event.listens_for(engine, "before_cursor_execute")
     def _take_turn(conn, _cursor, statement, _parameters, _context, _executemany):
         record = conn.connection._connection_record
         if record is not None and not record.info.get("writing") and statement.lstrip()[:6].upper() in writes:
-            lock.acquire()
+            turn.take()
             record.info["writing"] = True
 
     def _give_back(_dbapi_connection, record, *_):
         if record is not None and record.info.pop("writing", False):
-            lock.release()
+            turn.give()
 
     event.listen(engine, "checkin", _give_back)
     event.listen(engine, "invalidate", _give_back)

@@ -98,7 +98,8 @@ def test_a_tag_posted_round_robin_to_two_ingesters_is_located_by_one_tracker(ins
         listener.join(timeout=90)
     engine = create_engine(db_url)
     with engine.connect() as c:
-        fixes = dict(c.execute(select(Position.report_id, func.count()).group_by(Position.report_id)).all())
+        fixes = dict(c.execute(select(Position.report_id, func.count()).where(  # this site's alone: the schema is shared
+                Position.site_id == site, Position.report_kind == "uwb").group_by(Position.report_id)).all())
     engine.dispose()
     assert len(fixes) == len(reports) and set(fixes.values()) == {1}
     for k in (0, 1):  # every process's websocket clients see every fix and every event
@@ -152,13 +153,16 @@ def test_killing_a_locator_moves_its_partitions_and_loses_no_fix(installation):
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         with engine.connect() as c:
-            left = c.scalar(select(func.count()).select_from(UwbMeasurement).where(UwbMeasurement.located_at.is_(None)))
+            left = c.scalar(select(func.count()).select_from(UwbMeasurement).where(
+                    UwbMeasurement.site_id == site, UwbMeasurement.located_at.is_(None)))
         if left == 0:
             break
         time.sleep(0.5)
     with engine.connect() as c:
-        stored = {seq: rid for rid, seq in c.execute(select(UwbMeasurement.id, UwbMeasurement.seq)).all()}
-        fixes = dict(c.execute(select(Position.report_id, func.count()).group_by(Position.report_id)).all())
+        stored = {seq: rid for rid, seq in c.execute(select(UwbMeasurement.id, UwbMeasurement.seq).where(
+            UwbMeasurement.site_id == site)).all()}
+        fixes = dict(c.execute(select(Position.report_id, func.count()).where(  # this site's alone: the schema is shared
+                Position.site_id == site, Position.report_kind == "uwb").group_by(Position.report_id)).all())
     engine.dispose()
     assert len(acknowledged) > 200
     assert set(acknowledged) <= set(stored)

@@ -1,141 +1,228 @@
-"""End-to-end server figures: POST -> websocket latency and located fixes per second.
+"""End-to-end server figures over loopback (issue 9), on SQLite and PostgreSQL.
 
-Starts a real server (uvicorn, SQLite or --database-url) in this process's child, imports a
-4-anchor room, and measures in the same run:
-- latency: one report posted, time until its fix arrives on the websocket (median, p95);
-- throughput: reports posted in arrays of --batch, fixes/s until all arrive on the websocket;
-- the HTTP floor: GET /api/v1/health requests/s on the same server and client, so the
-  throughput reads as a ratio against what the server does for an empty request.
-Prints one JSON object.
+A real ``locus serve`` (its own process, keys on, one worker) with a 4-anchor room; in the same
+run, per database:
 
-    python bench/server.py --json [--database-url URL] [--reports 20000] [--batch 200]
+- ``batched``: POSTs of 200 reports from 4 concurrent clients, reports/s until every fix has
+  reached the websocket;
+- ``single``: one report per POST from 8 concurrent clients, reports/s likewise;
+- ``latency_ms``: measurement POST to its fix on a websocket, sampled while a steady
+  ``--rate`` reports/s flows from other tags (p50, p95, p99);
+- ``fanout``: the same latency with ``--fanout`` more websocket clients subscribed;
+- ``rss_mb``: the server's resident memory at start and end;
+- ``health_requests_per_s``: the HTTP floor, GET /api/v1/health from the same 8 clients, so the
+  single-report figure reads as a ratio against what the server does for an empty request.
+
+Prints one JSON object ({"sqlite": {...}, "postgresql": {...}}; PostgreSQL is skipped when
+``--postgres-url`` is unreachable).
+
+    python bench/server.py --json [--postgres-url URL] [--seconds 8] [--rate 1000] [--fanout 100]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import socket
-import statistics
-import subprocess
 import sys
-import tempfile
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import httpx
+import numpy as np
 from websockets.sync.client import connect
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench._server import BenchServer, fresh_postgres_schema  # noqa: E402
 from tests.factories import square_room_deployment, uwb_report  # noqa: E402
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+POSTGRES_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 
 
-def wait_healthy(url: str) -> None:
-    for _ in range(300):
-        try:
-            if httpx.get(f"{url}/api/v1/health", timeout=1).status_code == 200:
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return round(int(line.split()[1]) / 1024, 1)
+    return float("nan")
+
+
+class FixCounter:
+    """A websocket reader counting the fixes of one site, and noting when each tag's fix came."""
+
+    def __init__(self, ws_url: str):
+        self.ws = connect(ws_url, max_size=None, legacy=True)
+        self.ws.recv(timeout=5)  # the hello frame
+        self.count = 0
+        self.seen: dict[str, float] = {}
+        self.lock = threading.Lock()
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._read, daemon=True)
+        self.thread.start()
+
+    def _read(self) -> None:
+        while not self.stop.is_set():
+            try:
+                frame = json.loads(self.ws.recv(timeout=0.5))
+            except TimeoutError:
+                continue
+            except Exception:
                 return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.1)
-    raise RuntimeError("server did not start")
+            if frame.get("type") == "positions":
+                now = time.perf_counter()
+                with self.lock:
+                    self.count += len(frame["positions"]) + frame.get("superseded_fixes", 0)
+                    for fix in frame["positions"]:
+                        self.seen[f"{fix['tag_id']}@{fix['timestamp']}"] = now
+
+    def wait_for(self, total: int, timeout_s: float = 300.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while self.count < total and time.monotonic() < deadline:
+            time.sleep(0.01)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(timeout=5)
+        self.ws.close()
+
+
+def _bodies(doc: dict, site: str, n: int, per_body: int, t0: float) -> list[list[dict]]:
+    reports = [uwb_report(doc, f"{site}-t{j % 50}", 1 + (j % 80) / 10, 1 + (j % 70) / 10, timestamp=t0 + j * 0.01)
+               for j in range(n)]
+    return [reports[i:i + per_body] for i in range(0, n, per_body)]
+
+
+def _post_all(base: str, headers: dict, bodies: list, clients: int) -> None:
+    chunks = [bodies[k::clients] for k in range(clients)]
+
+    def run(chunk):
+        with httpx.Client(base_url=base, headers=headers, timeout=60) as c:
+            for body in chunk:
+                c.post("/api/v1/measurements/uwb", json=body).raise_for_status()
+
+    with ThreadPoolExecutor(clients) as pool:
+        list(pool.map(run, chunks))
+
+
+def throughput(server: BenchServer, doc: dict, site: str, counter: FixCounter, *, reports: int, per_body: int,
+               clients: int, t0: float) -> float:
+    bodies = _bodies(doc, site, reports, per_body, t0)
+    if per_body == 1:
+        bodies = [b[0] for b in bodies]
+    before = counter.count
+    started = time.perf_counter()
+    _post_all(server.base_url, server.headers, bodies, clients)
+    counter.wait_for(before + reports)
+    return round((counter.count - before) / (time.perf_counter() - started), 1)
+
+
+def latency(server: BenchServer, doc: dict, site: str, counter: FixCounter, *, rate: float, seconds: float,
+            t0: float) -> dict:
+    """p50/p95/p99 of POST -> fix on the websocket for probe reports, while ``rate`` reports/s
+    of background traffic flow in 20-report bodies."""
+    stop = threading.Event()
+    per_body = 20
+
+    def background():
+        with httpx.Client(base_url=server.base_url, headers=server.headers, timeout=60) as c:
+            j, next_at = 0, time.perf_counter()
+            while not stop.is_set():
+                body = [uwb_report(doc, f"{site}-bg{(j + k) % 50}", 1 + ((j + k) % 80) / 10, 2.0,
+                                   timestamp=t0 + (j + k) * 0.001) for k in range(per_body)]
+                c.post("/api/v1/measurements/uwb", json=body)
+                j += per_body
+                next_at += per_body / rate
+                time.sleep(max(0.0, next_at - time.perf_counter()))
+
+    flow = threading.Thread(target=background, daemon=True)
+    flow.start()
+    samples = []
+    with httpx.Client(base_url=server.base_url, headers=server.headers, timeout=60) as c:
+        deadline = time.perf_counter() + seconds
+        i = 0
+        while time.perf_counter() < deadline:
+            ts = t0 + 10_000 + i
+            key = f"{site}-probe@{ts}"
+            started = time.perf_counter()
+            c.post("/api/v1/measurements/uwb", json=uwb_report(doc, f"{site}-probe", 3.0 + i % 4, 4.0, timestamp=ts))
+            while key not in counter.seen and time.perf_counter() - started < 5:
+                time.sleep(0.0005)
+            if key in counter.seen:
+                samples.append((counter.seen[key] - started) * 1000)
+            i += 1
+            time.sleep(0.02)
+    stop.set()
+    flow.join(timeout=10)
+    ms = np.array(samples)
+    return {"p50": round(float(np.percentile(ms, 50)), 2), "p95": round(float(np.percentile(ms, 95)), 2),
+            "p99": round(float(np.percentile(ms, 99)), 2), "samples": int(ms.size), "at_reports_per_s": rate}
+
+
+def health_per_s(server: BenchServer, clients: int = 8, n: int = 400) -> float:
+    def run(_):
+        with httpx.Client(base_url=server.base_url, headers=server.headers, timeout=30) as c:
+            for _ in range(n // clients):
+                c.get("/api/v1/health")
+
+    started = time.perf_counter()
+    with ThreadPoolExecutor(clients) as pool:
+        list(pool.map(run, range(clients)))
+    return round(n / (time.perf_counter() - started), 1)
+
+
+def one_database(database_url: str | None, args) -> dict:
+    with BenchServer(database_url) as server:
+        site = f"bench-{int(time.time())}"
+        doc = square_room_deployment(site, tag_ids=())
+        httpx.put(f"{server.base_url}/api/v1/sites/{site}/deployment", json=doc, headers=server.headers,
+                  timeout=30).raise_for_status()
+        ws_url = f"ws://127.0.0.1:{server.port}/api/v1/stream?site_id={site}&token={server.key}"
+        counter = FixCounter(ws_url)
+        start_rss = rss_mb(server.pid)
+        out = {"database": (database_url or "sqlite").split(":")[0].split("+")[0]}
+        out["batched"] = {"reports_per_s": throughput(server, doc, site, counter, reports=args.reports, per_body=200,
+                                                      clients=4, t0=1_000.0), "per_post": 200, "clients": 4}
+        out["single"] = {"reports_per_s": throughput(server, doc, site, counter, reports=args.single_reports,
+                                                     per_body=1, clients=8, t0=100_000.0), "per_post": 1, "clients": 8}
+        out["health_requests_per_s"] = health_per_s(server)
+        out["latency_ms"] = latency(server, doc, site, counter, rate=args.rate, seconds=args.seconds, t0=200_000.0)
+        idle = [connect(ws_url, max_size=None, legacy=True) for _ in range(args.fanout)]
+        try:
+            fanned = latency(server, doc, site, counter, rate=args.rate, seconds=args.seconds, t0=400_000.0)
+        finally:
+            for ws in idle:
+                try:
+                    ws.close()
+                except Exception:  # a client the server gave up on (keepalive) is closed already
+                    pass
+        out["fanout"] = {"clients": args.fanout, "p50_ms": fanned["p50"], "p99_ms": fanned["p99"]}
+        out["rss_mb"] = {"start": start_rss, "end": rss_mb(server.pid)}
+        counter.close()
+        return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--database-url", default=None)
-    parser.add_argument("--reports", type=int, default=20_000)
-    parser.add_argument("--batch", type=int, default=200)
-    parser.add_argument("--latency-samples", type=int, default=200)
+    parser.add_argument("--postgres-url", default=POSTGRES_URL)
+    parser.add_argument("--reports", type=int, default=20_000, help="batched phase")
+    parser.add_argument("--single-reports", type=int, default=3_000, help="one-per-POST phase")
+    parser.add_argument("--rate", type=float, default=1000.0, help="background reports/s during the latency phases")
+    parser.add_argument("--seconds", type=float, default=8.0, help="length of each latency phase")
+    parser.add_argument("--fanout", type=int, default=100, help="extra websocket clients in the fan-out phase")
+    parser.add_argument("--only", choices=("sqlite", "postgresql"), default=None)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
-
-    tmp = tempfile.mkdtemp()
-    url_db = args.database_url or f"sqlite:///{tmp}/bench.db"
-    port = free_port()
-    env = {**os.environ, "LOCUS_DATABASE_URL": url_db, "LOCUS_LOG_LEVEL": "warning"}
-    # As deployed: keys on, an admin key for the bench's own requests.
-    key = subprocess.run([sys.executable, "-m", "app.cli", "auth", "create-key", "--name", f"bench-{port}",
-                          "--scope", "admin"], env=env, capture_output=True, text=True, check=True).stdout.strip()
-    server = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(port)], env=env,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    base = f"http://127.0.0.1:{port}"
-    try:
-        wait_healthy(base)
-        site = f"bench-{int(time.time())}"
-        doc = square_room_deployment(site)
-        client = httpx.Client(base_url=base, timeout=30, headers={"Authorization": f"Bearer {key}"})
-        client.put(f"/api/v1/sites/{site}/deployment", json=doc).raise_for_status()
-        ws = connect(f"ws://127.0.0.1:{port}/api/v1/stream?site_id={site}&token={key}", max_size=None, legacy=True)
-        ws.recv(timeout=5)
-
-        latencies_ms = []
-        for i in range(args.latency_samples):
-            started = time.perf_counter()
-            client.post("/api/v1/measurements/uwb",
-                        json=uwb_report(doc, f"{site}-lat", 2 + (i % 6), 3.0, timestamp=1000.0 + i))
-            while True:
-                frame = json.loads(ws.recv(timeout=5))
-                if frame["type"] == "positions":
-                    break
-            latencies_ms.append((time.perf_counter() - started) * 1000)
-
-        bodies = []
-        for start in range(0, args.reports, args.batch):
-            bodies.append([uwb_report(doc, f"{site}-t{j % 50}", 1 + (j % 80) / 10, 1 + (j % 70) / 10,
-                                      timestamp=5000.0 + j) for j in range(start, min(start + args.batch, args.reports))])
-        received = 0
-        done = threading.Event()
-
-        dropped = 0
-
-        def count() -> None:
-            nonlocal received, dropped
-            try:
-                while received + dropped < args.reports:
-                    frame = json.loads(ws.recv(timeout=30))
-                    dropped = max(dropped, frame.get("superseded_fixes", 0))
-                    if frame["type"] == "positions":
-                        received += len(frame["positions"])
-            finally:
-                done.set()
-
-        counter = threading.Thread(target=count, daemon=True)
-        started = time.perf_counter()
-        counter.start()
-        for body in bodies:
-            client.post("/api/v1/measurements/uwb", json=body).raise_for_status()
-        done.wait(timeout=300)
-        elapsed = time.perf_counter() - started
-        fixes_per_s = received / elapsed
-
-        started = time.perf_counter()
-        n_health = 500
-        for _ in range(n_health):
-            client.get("/api/v1/health")
-        health_per_s = n_health / (time.perf_counter() - started)
-        requests_per_s = len(bodies) / elapsed
-        out = {
-            "database": url_db.split(":")[0],
-            "latency_ms": {"median": round(statistics.median(latencies_ms), 2),
-                           "p95": round(sorted(latencies_ms)[int(0.95 * len(latencies_ms)) - 1], 2)},
-            "throughput": {"reports": args.reports, "fixes_received": received, "fixes_superseded": dropped, "batch": args.batch, "fixes_per_s": round(fixes_per_s, 1),
-                           "ingest_requests_per_s": round(requests_per_s, 1),
-                           "health_requests_per_s": round(health_per_s, 1),
-                           "ingest_request_cost_vs_health": round(health_per_s / requests_per_s, 2)},
-        }
-        print(json.dumps(out) if args.json else json.dumps(out, indent=2))
-    finally:
-        server.terminate()
-        server.wait(timeout=20)
+    results = {}
+    if args.only != "postgresql":
+        results["sqlite"] = one_database(None, args)
+    if args.only != "sqlite":
+        try:
+            url = fresh_postgres_schema(args.postgres_url)
+        except Exception as exc:  # no PostgreSQL here: say so, keep the SQLite figures
+            results["postgresql"] = {"skipped": f"{type(exc).__name__}: {exc}"}
+        else:
+            results["postgresql"] = one_database(url, args)
+    print(json.dumps(results) if args.json else json.dumps(results, indent=2))
 
 
 if __name__ == "__main__":

@@ -164,6 +164,19 @@ def drain(live_server: LiveServer) -> None:
     asyncio.run_coroutine_threadsafe(services.locator.drain(), loop).result(timeout=30)
 
 
+def wait_models_ready(client, site_id: str, *, timeout_s: float = 120.0, until=None) -> dict:
+    """The site's model status once its models serve its current version (and ``until(status)``
+    holds, when given); fails on a failed fit or after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        status = client.get(f"/api/v1/sites/{site_id}/models").json()
+        if status["status"] == "ready" and status["serving_version"] == status["site_version"] \
+                and (until is None or until(status)):
+            return status
+        assert status["status"] != "failed" and time.monotonic() < deadline, status
+        time.sleep(0.05)
+
+
 def services_loop(live_server: LiveServer):
     return live_server.services.locator._task.get_loop()
 

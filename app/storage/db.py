@@ -262,7 +262,7 @@ class _WriterTurn:
             while self._count and self._thread != me:
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    logger.warning("a SQLite write turn was not given back within %.0f s; going ahead", self._wait_s)
+                    log.warning("a SQLite write turn was not given back within %.0f s; going ahead", self._wait_s)
                     self._count = 0
                     break
                 self._free.wait(left)

@@ -3,7 +3,6 @@ batches of 1, 7, 256 and 2,048, and `locus eval` gives the fixes a live server g
 
 from __future__ import annotations
 
-import time
 
 import httpx
 import numpy as np
@@ -14,7 +13,7 @@ from app.evaluation.runner import _parse_test_line, build_site, evaluate
 from app.locating.engine import Engine, EngineSettings
 from app.locating.reports import RangeReading, UwbReport
 from app.simulation import scenarios
-from tests.conftest import drain
+from tests.conftest import drain, wait_models_ready
 
 
 def walk(doc: dict, *, duration_s: float, n_tags: int, seed: int, prefix: str = "") -> list[dict]:
@@ -126,14 +125,6 @@ def post_in_time_order(client: httpx.Client, lines: list[dict], rng: np.random.G
         assert r.status_code == 202, r.text
 
 
-def wait_ready(client: httpx.Client, site_id: str, *, timeout_s: float = 120.0) -> dict:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        status = client.get(f"/api/v1/sites/{site_id}/models").json()
-        if status["status"] == "ready" and status["serving_version"] == status["site_version"]:
-            return status
-        assert status["status"] != "failed" and time.monotonic() < deadline, status
-        time.sleep(0.05)
 
 
 def test_locus_eval_and_a_live_server_give_the_same_fixes(live_server, client, site_id):
@@ -150,7 +141,7 @@ def test_locus_eval_and_a_live_server_give_the_same_fixes(live_server, client, s
     r = client.post(f"/api/v1/sites/{site_id}/fingerprints", content=body,
                     headers={"content-type": "application/x-ndjson"})
     assert r.status_code == 200, r.text
-    status = wait_ready(client, site_id)
+    status = wait_models_ready(client, site_id)
     assert status["survey_lines"]["uwb"] + status["survey_lines"]["wifi"] == len(train)
     post_in_time_order(client, lines, np.random.default_rng(6))
     drain(live_server)

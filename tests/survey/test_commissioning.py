@@ -5,22 +5,12 @@ for each, the survey measured, and ``locus eval`` on the exported survey improvi
 from __future__ import annotations
 
 import json
-import time
 
 import numpy as np
 
 from app.simulation import scenarios
 from tests.calibration.factories import PINS, flat_site, range_lines, rough
-
-
-def _ready(client, site_id: str, timeout_s: float = 120.0) -> dict:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        status = client.get(f"/api/v1/sites/{site_id}/models").json()
-        if status["status"] == "ready" and status["serving_version"] == status["site_version"]:
-            return status
-        assert status["status"] != "failed" and time.monotonic() < deadline, status
-        time.sleep(0.1)
+from tests.conftest import wait_models_ready
 
 
 def _eval(capsys, tmp_path, name: str, doc: dict, train_text: str, test: list[dict]) -> dict:
@@ -59,7 +49,7 @@ def test_a_site_from_rough_anchors_to_a_surveyed_versioned_measured_site(client,
         body = "\n".join(json.dumps(line) for line in part)
         assert client.post(f"/api/v1/sites/{site_id}/fingerprints", content=body,
                            headers={"content-type": "application/x-ndjson"}).status_code == 200
-        versions.append(_ready(client, site_id)["model_version"])
+        versions.append(wait_models_ready(client, site_id)["model_version"])
         # 3. What the server holds, exported, replayed by locus eval on the placed anchors.
         exported = client.get(f"/api/v1/sites/{site_id}/fingerprints/export", params={"format": "jsonl"}).text
         deployment = client.get(f"/api/v1/sites/{site_id}/deployment").json()

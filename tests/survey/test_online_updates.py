@@ -5,7 +5,6 @@ bounded per zone with even coverage, and counted in the next model version."""
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 from sqlalchemy import create_engine, func, select
@@ -16,7 +15,7 @@ from app.locating.site_model import SiteModel
 from app.locating.training import train_site
 from app.storage.models import UwbFingerprint
 from app.survey.repository import make_room
-from tests.conftest import drain
+from tests.conftest import drain, wait_models_ready
 from tests.factories import ranges_for, square_room_deployment
 
 
@@ -88,12 +87,7 @@ def test_online_updates_are_stored_bounded_and_counted_in_the_next_model_version
     r = client.put(settings_url, json={"faul_online_updates": True, "faul_online_max_per_zone": 40})
     assert r.status_code == 200, r.text
     assert r.json()["effective_faul_online_updates"] is True and r.json()["effective_faul_online_max_per_zone"] == 40
-    deadline = time.monotonic() + 90
-    while (status := client.get(f"/api/v1/sites/{site_id}/models").json())["status"] != "ready" \
-            or status["serving_version"] != status["site_version"]:
-        assert status["status"] != "failed" and time.monotonic() < deadline, status
-        time.sleep(0.05)
-    before = status["model_version"]
+    before = wait_models_ready(client, site_id)["model_version"]
 
     rng = np.random.default_rng(2)
     points = list(zip(rng.uniform(0.3, 9.7, 160), rng.uniform(0.3, 9.7, 160)))
@@ -115,13 +109,8 @@ def test_online_updates_are_stored_bounded_and_counted_in_the_next_model_version
     assert counts == {"west": 40, "east": 40}  # 160 offered, 40 kept per zone
     assert surveyed == 300  # the survey is never replaced
     # 100 additions refit the site: the next version counts the online fingerprints.
-    deadline = time.monotonic() + 90
-    while True:
-        status = client.get(f"/api/v1/sites/{site_id}/models").json()
-        if status["model_version"] != before and status["status"] == "ready" and status["survey_lines"]["uwb_online"]:
-            break
-        assert time.monotonic() < deadline, status
-        time.sleep(0.1)
+    status = wait_models_ready(client, site_id, until=lambda s: s["model_version"] != before
+                               and s["survey_lines"]["uwb_online"])
     assert status["survey_lines"]["uwb"] == 300 + status["survey_lines"]["uwb_online"]
     versions = client.get(f"/api/v1/sites/{site_id}/models/versions").json()
     assert versions[0]["survey_lines"]["uwb_online"] > 0 and versions[-1]["survey_lines"]["uwb_online"] == 0

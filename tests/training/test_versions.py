@@ -12,7 +12,7 @@ import pytest
 from app.locating.training import TrainedModels
 from app.storage.db import Database, migrate_to_head
 from app.training import versions
-from tests.conftest import make_key
+from tests.conftest import make_key, wait_models_ready
 from tests.factories import square_room_deployment
 
 
@@ -29,16 +29,9 @@ def _survey(client, site_id: str, doc: dict, points) -> None:
     assert r.status_code == 200, r.text
 
 
-def _serving(client, site_id: str, *, wifi_lines: int, timeout_s: float = 90.0) -> dict:
+def _serving(client, site_id: str, *, wifi_lines: int) -> dict:
     """The model status once models fitted on ``wifi_lines`` WiFi lines serve."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        status = client.get(f"/api/v1/sites/{site_id}/models").json()
-        if status["status"] == "ready" and status["survey_lines"]["wifi"] == wifi_lines \
-                and status["serving_version"] == status["site_version"]:
-            return status
-        assert status["status"] != "failed" and time.monotonic() < deadline, status
-        time.sleep(0.05)
+    return wait_models_ready(client, site_id, until=lambda s: s["survey_lines"]["wifi"] == wifi_lines)
 
 
 GRID = [(x / 2, y / 2) for x in range(2, 20) for y in range(2, 20)]  # 324 points, 0.5 m apart

@@ -448,6 +448,7 @@ def cmd_dataset_convert(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from app.calibration.cli import add_commands as add_anchor_commands
     from app.survey.cli import add_commands as add_survey_commands
+    from app.status.cli import add_commands as add_status_commands
     from app.training.cli import add_version_commands as add_model_version_commands
     from app.config import NLOS_CLASSIFIERS
 
@@ -553,6 +554,7 @@ def build_parser() -> argparse.ArgumentParser:
     conv.set_defaults(func=cmd_dataset_convert)
     add_anchor_commands(sub)
     add_survey_commands(sub)
+    add_status_commands(sub)
     return parser
 
 

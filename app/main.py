@@ -28,6 +28,7 @@ from app.streaming.endpoints import router as stream_router
 from app.survey.endpoints import router as survey_router
 from app.survey.endpoints import surveys as surveys_router
 from app.survey.endpoints import efficacy_router
+from app.status.endpoints import router as status_router
 from app.resources import STATIC_DIR
 from app.training.endpoints import router as models_router
 
@@ -113,7 +114,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_openapi(app)
     app.add_middleware(RequestContext, body_limit=body_limit_for(settings))
     # The deployment router ends in catch-all /sites/{site_id}/{collection} routes: it goes last.
-    for router in (ingestion_router, positions_router, survey_router, surveys_router, efficacy_router, stream_router, keys_router, models_router,
+    for router in (ingestion_router, positions_router, survey_router, surveys_router, efficacy_router, status_router,
+                   stream_router, keys_router, models_router,
                    calibration_router, deployment_router):
         app.include_router(router)
 

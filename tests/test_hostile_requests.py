@@ -245,6 +245,9 @@ CASES = [
     ("model-compare-missing", "GET", f"{ITEMS}/models/compare", {"params": {"a": 1}}, 422, "b"),
     ("model-compare-text", "GET", f"{ITEMS}/models/compare", {"params": {"a": "one", "b": 2}}, 422, "a"),
     ("efficacy-unknown-site", "GET", "/api/v1/sites/nowhere/efficacy", {}, 404, "nowhere"),
+    ("status-window-zero", "GET", f"{ITEMS}/status", {"params": {"window_s": 0}}, 422, "window_s"),
+    ("status-window-text", "GET", f"{ITEMS}/status", {"params": {"window_s": "a minute"}}, 422, "window_s"),
+    ("status-unknown-site", "GET", "/api/v1/sites/nowhere/status", {}, 404, "nowhere"),
     ("efficacy-bad-plot", "GET", f"{ITEMS}/efficacy/pie.png", {}, 422, "plot"),
     # ---- keys
     ("key-bad-scope", "POST", "/api/v1/keys", {"json": {"name": "k1", "scope": "root"}}, 422, "scope"),

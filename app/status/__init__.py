@@ -1,0 +1,1 @@
+"""A site's live status for operators: anchors heard, ingestion and fix rates, clients, models."""

@@ -92,8 +92,10 @@ def rp_accuracy(site: SiteModel, wifi_rows: list[dict], *, tag_height_m: float) 
     for rp in points:
         at = labels == rp
         x_m, y_m = survey.scan_positions_m[at][0]
+        # A point with one scan is never in a training fold when it is tested: eq. 1 says
+        # nothing about it (None), rather than a 0 that blames the point.
         out.append({"rp": str(rp), "floor": str(survey.scan_floors[at][0]), "x_m": float(x_m), "y_m": float(y_m),
-                    "scans": int(at.sum()), "accuracy": _round(accuracy.get(rp))})
+                    "scans": int(at.sum()), "accuracy": _round(accuracy.get(rp)) if at.sum() >= 2 else None})
     return out
 
 
@@ -187,7 +189,10 @@ def site_efficacy(doc: dict, wifi_rows: list[dict], uwb_rows: list[dict], *, set
         "warnings": [f"zone {z['zone']}: {z['warning']}" for z in density if z["warning"]]
                     + ([] if holdout or not wifi_rows else
                        [f"only {len(set(map(_position_key, wifi_rows)))} WiFi positions: fewer than {MIN_POSITIONS}, "
-                        "nothing held out"]),
+                        "nothing held out"])
+                    + ([] if not points or any(p["scans"] >= 2 for p in points) else
+                       ["one WiFi scan per reference point: accuracy per reference point (seed 001 eq. 1) needs "
+                        "several scans at each point"]),
     }
 
 

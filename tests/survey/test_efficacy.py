@@ -115,3 +115,12 @@ def test_locus_survey_efficacy_prints_the_figures_and_writes_the_plots(client, s
     assert "WiFi hold-out" in out and "zone identification by density" in out and "warning: zone Z1" in out
     assert sorted(p.name for p in tmp_path.glob("*.png")) == sorted(f"{site_id}-{name}.png" for name in PLOTS)
     assert main(["survey", "efficacy", "no-such-site", "--url", live_server.base_url, *key]) == 2
+
+
+def test_one_scan_per_point_leaves_eq_1_unmeasured_and_says_so():
+    doc = scenarios.five_room_flat()
+    wifi, uwb = _rows(scenarios.survey_lines(doc, density_per_m2=5.0, rng=np.random.default_rng(3), scans_per_rp=1))
+    figures = site_efficacy(doc, wifi, uwb, settings=Settings(database_url="sqlite://"))
+    assert figures["rp_accuracy"]["points"] and all(p["accuracy"] is None for p in figures["rp_accuracy"]["points"])
+    assert figures["rp_accuracy"]["mean"] is None
+    assert any("one WiFi scan per reference point" in w for w in figures["warnings"])

@@ -12,8 +12,8 @@ from pydantic import TypeAdapter
 from starlette.concurrency import run_in_threadpool
 
 from app.auth import service
-from app.auth.dependencies import AdminKey
-from app.auth.schemas import KeyCreate, KeyCreated, KeyOut
+from app.auth.dependencies import AdminKey, IngestKey
+from app.auth.schemas import KeyCreate, KeyCreated, KeyOut, WhoAmI
 from app.bodies import read_json
 from app.dependencies import ServicesDep, SessionDep
 from app.deployment.schemas import ENTITY_ID_PATTERN
@@ -26,6 +26,14 @@ _CREATE = TypeAdapter(KeyCreate)
 @router.get("", response_model=list[KeyOut], responses=errors_for(401, 403, 503))
 def list_keys(session: SessionDep, principal: AdminKey):
     return service.list_keys(session, site_id=principal.site_id)
+
+
+@router.get("/me", response_model=WhoAmI, responses=errors_for(401, 503))
+def who_am_i(principal: IngestKey, services: ServicesDep):
+    """The key this request was sent with: its name, scope and site, so a client (the dashboard)
+    can offer only what the key may do. With LOCUS_AUTH=off: scope admin, no name."""
+    return WhoAmI(name=principal.name, scope=principal.scope, site_id=principal.site_id,
+                  auth=services.settings.auth)
 
 
 @router.post("", status_code=201, response_model=KeyCreated, responses=errors_for(400, 401, 403, 409, 413, 415, 422, 503),

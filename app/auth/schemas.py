@@ -35,3 +35,10 @@ class KeyOut(BaseModel):
 
 class KeyCreated(KeyOut):
     secret: str = Field(description="The key itself: shown this once, only its hash is stored.")
+
+
+class WhoAmI(BaseModel):
+    name: str | None = Field(description="The key's name; null when LOCUS_AUTH=off.")
+    scope: Scope
+    site_id: str | None = Field(description="The one site the key works on; null = every site.")
+    auth: Literal["on", "off"] = Field(description="off: LOCUS_AUTH=off, everyone may do everything.")

@@ -33,6 +33,8 @@ from app.deployment.validation import DeploymentLimits
 from app.errors import NotFound
 from app.estimation.methods import METHODS
 from app.openapi import body_of, errors_for
+from app.positions import repository as positions_repository
+from app.storage.types import datetime_to_epoch
 
 router = APIRouter(prefix="/api/v1/sites", tags=["deployment"])
 SiteId = Annotated[str, Path(pattern=ENTITY_ID_PATTERN, max_length=64, description="The site's id.")]
@@ -143,11 +145,18 @@ async def _edit(services, site_id: str | None, work, *, status: int = 200, timeo
     return _json(content, status=status, version=version)
 
 
+def _summary(site, last_fix: dict) -> SiteSummary:
+    when = last_fix.get(site.id)
+    return SiteSummary(id=site.id, name=site.name, version=site.version,
+                       last_fix_at=datetime_to_epoch(when) if when is not None else None)
+
+
 @router.get("", response_model=list[SiteSummary], responses=READ)
 def list_sites(session: SessionDep, principal: ReadKey):
-    """Every site (a key bound to one site sees that one)."""
-    return [SiteSummary(id=s.id, name=s.name, version=s.version) for s in repository.list_sites(session)
-            if principal.may_use(s.id)]
+    """Every site (a key bound to one site sees that one), by id, each with when its newest
+    fix was taken (``last_fix_at``)."""
+    last_fix = positions_repository.last_fix_by_site(session)
+    return [_summary(s, last_fix) for s in repository.list_sites(session) if principal.may_use(s.id)]
 
 
 @router.post("", response_model=ImportResult, status_code=201, responses=WRITE, openapi_extra=body_of(SiteCreate))
@@ -160,7 +169,8 @@ async def create_site(request: Request, services: ServicesDep, principal: AdminK
 @router.get("/{site_id}", response_model=SiteSummary, responses=READ)
 def get_site(site_id: SiteId, session: SessionDep, principal: ReadKey):
     site = service.require_site(session, site_id)
-    return _json(SiteSummary(id=site.id, name=site.name, version=site.version).model_dump(), version=site.version)
+    summary = _summary(site, positions_repository.last_fix_by_site(session, site_id))
+    return _json(summary.model_dump(), version=site.version)
 
 
 @router.patch("/{site_id}", response_model=ImportResult, responses=WRITE, openapi_extra=body_of(SiteRename))

@@ -129,6 +129,9 @@ class SiteSummary(BaseModel):
     id: str
     name: str
     version: int
+    last_fix_at: float | None = Field(
+        default=None, description="Epoch seconds of the site's newest fix; null while it has none. The dashboard "
+                                  "opens the site in use (the newest fix) first.")
 
 
 class ImportResult(BaseModel):

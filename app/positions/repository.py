@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from datetime import datetime
 
-from sqlalchemy import Connection, and_, or_, select
+from sqlalchemy import Connection, and_, func, or_, select
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
@@ -63,6 +63,16 @@ def latest_for_site(session: Session, site_id: str) -> list[dict]:
             select(LatestPosition.fix).where(LatestPosition.site_id == site_id).order_by(LatestPosition.tag_id)
         )
     )
+
+
+def last_fix_by_site(session: Session, site_id: str | None = None) -> dict[str, datetime]:
+    """When each site's (or the one ``site_id``'s) newest fix was taken; sites without fixes
+    are left out."""
+    query = select(LatestPosition.site_id, func.max(LatestPosition.timestamp)).group_by(LatestPosition.site_id)
+    if site_id is not None:
+        query = query.where(LatestPosition.site_id == site_id)
+    rows = session.execute(query)
+    return {site_id: when for site_id, when in rows if when is not None}
 
 
 def history(

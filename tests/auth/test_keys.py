@@ -213,6 +213,8 @@ def test_auth_off_opens_everything_and_says_so(database_url, site_id):
     server, thread, live = start_server(database_url, auth="off")
     try:
         assert httpx.get(f"{live.base_url}/api/v1/health").json()["auth"] == "off"
+        me = httpx.get(f"{live.base_url}/api/v1/keys/me").json()
+        assert me == {"name": None, "scope": "admin", "site_id": None, "auth": "off"}
         doc = square_room_deployment(site_id)
         assert httpx.put(f"{live.base_url}/api/v1/sites/{site_id}/deployment", json=doc).status_code == 200
         with connect(f"{live.ws_url}/api/v1/stream?site_id={site_id}") as ws:
@@ -250,3 +252,18 @@ def test_no_secret_reaches_the_log(tmp_path):
     log = server.log
     assert "/api/v1/sites" in log and "token=***" in log  # the access log is on, and masks
     assert secret not in log and "refused-secret" not in log
+
+
+def test_a_key_can_ask_who_it_is(live_server, site_id):
+    """GET /api/v1/keys/me names the key's scope and site, so the dashboard offers only what
+    the key may do; any valid key may ask, an unknown one gets 401."""
+    base = live_server.base_url
+    for scope in ("ingest", "read", "admin"):
+        me = httpx.get(f"{base}/api/v1/keys/me", headers=bearer(live_server.key(scope)))
+        assert me.status_code == 200, me.text
+        assert me.json()["scope"] == scope and me.json()["site_id"] is None and me.json()["auth"] == "on"
+        assert me.json()["name"].startswith(f"test-{scope}-")
+    bound = httpx.get(f"{base}/api/v1/keys/me", headers=bearer(live_server.key("read", site_id=site_id)))
+    assert bound.json()["site_id"] == site_id
+    assert httpx.get(f"{base}/api/v1/keys/me").status_code == 401
+    assert httpx.get(f"{base}/api/v1/keys/me", headers=bearer("locus_" + "x" * 43)).status_code == 401

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import copy
 
+import pytest
+
 from tests.factories import png_floorplan, square_room_deployment
 
 
@@ -223,3 +225,23 @@ def test_etag_and_if_match_keep_two_editors_from_losing_an_edit(client, site_id)
     ok = client.put(f"{base}/settings", json={"method": "uwb"}, headers={"If-Match": fresh})
     assert ok.status_code == 200 and ok.headers["etag"] != fresh
     assert client.put(f"{base}/settings", json={"method": "uwb"}, headers={"If-Match": "*"}).status_code == 200
+
+
+def test_sites_listing_says_when_each_site_last_had_a_fix(client, live_server, site_id):
+    """``last_fix_at`` (the newest fix's time, null without fixes) lets the dashboard open the
+    site in use rather than the alphabetically first."""
+    from tests.conftest import drain
+    from tests.factories import uwb_report
+
+    idle = f"{site_id}-idle"
+    docs = {sid: square_room_deployment(sid, tag_ids=[f"{sid}-t"]) for sid in (site_id, idle)}
+    for doc in docs.values():
+        assert put(client, doc).status_code == 200
+    report = uwb_report(docs[site_id], f"{site_id}-t", 3.0, 4.0, timestamp=1765704000.5)
+    assert client.post("/api/v1/measurements/uwb", json=report).status_code == 202
+    drain(live_server)
+    sites = {s["id"]: s for s in client.get("/api/v1/sites").json()}
+    assert sites[site_id]["last_fix_at"] == pytest.approx(1765704000.5)
+    assert sites[idle]["last_fix_at"] is None
+    assert client.get(f"/api/v1/sites/{site_id}").json()["last_fix_at"] == pytest.approx(1765704000.5)
+    assert client.get(f"/api/v1/sites/{idle}").json()["last_fix_at"] is None

@@ -1,22 +1,27 @@
 // Locus dashboard: picks a site and floor, keeps the latest fix per tag from REST and the
 // websocket stream, and paints it with requestAnimationFrame. Fixes never touch the DOM
 // directly; the side panel is refreshed a few times a second from the same state.
+// Three modes share the map: Live, Replay (replay.js) and Edit (editor.js, admin keys only).
 
 import { FloorView, methodColor, knownMethods } from "/static/render.js";
+import { ApiError, apiFetch, enc, getJSON, getKey, imageObjectUrl, setKey } from "/static/api.js";
+import { createReplay } from "/static/replay.js";
+import { createEditor } from "/static/editor.js";
 
 const TRAIL_LENGTH = 20;
 const EVENT_LOG_LENGTH = 20;
 const STALE_AFTER_S = 10;
 const PANEL_REFRESH_MS = 250;
 const SITES_POLL_MS = 5000;
+const OCCUPANCY_POLL_MS = 3000; // the server's count (debounced like the zone events)
 const BACKOFF_MIN_MS = 500;
 const BACKOFF_MAX_MS = 10000;
 const EASE_TAU_MS = 90;     // display smoothing between fixes
 const SNAP_DISTANCE_M = 3;  // jumps longer than this are drawn at once, not eased
 const CATCH_UP_DELAY_MS = 300;
+const MAX_FLOOR_TABS = 4;   // more floors (or several buildings) get a drop-down instead
 
 const $ = (id) => document.getElementById(id);
-const enc = encodeURIComponent;
 
 // ---------------------------------------------------------------- state
 
@@ -29,8 +34,12 @@ const locus = {
   reconnects: 0,
   missedZoneEvents: 0, // zone events the server had to shed for us (slow client)
   zoneEvents: [],     // newest first, at most EVENT_LOG_LENGTH
+  occupancy: {},      // zone_id -> [tag ids], from the server's debounced state and events
   siteId: null,
   floorId: null,
+  mode: "live",
+  scope: null,        // the key's scope: read or admin ("admin" when the server is open)
+  following: null,
   stats: { drawMs: 0, panelMs: 0 },
   dropConnection: () => socket?.close(4000, "dropped by client"),
 };
@@ -38,6 +47,7 @@ window.locus = locus;
 
 const tracks = new Map(); // tag_id -> {id, fix, trail, dispX, dispY, refTimeS}
 let deployment = null;
+let deploymentEtag = null;
 let zonesById = new Map();
 let tagNames = new Map();
 let selectedId = null;
@@ -48,19 +58,30 @@ let reconnectTimer = null;
 let countdownTimer = null;
 let stableTimer = null;
 let catchUpTimer = null;
+let occupancyTimer = null;
 const shed = { frames: 0, events: 0 }; // counters as last reported on this connection
 let dirty = true;
 let panelUrgent = true; // a click or a floor change: refresh the panel on the next frame
 let eventsDirty = false;
 let eventSeq = 0;
+let occupancy = new Map(); // zone_id -> Set of tag ids
 
 const view = new FloorView($("floor-canvas"));
 view.onNeedsRedraw = () => { dirty = true; };
 Object.defineProperty(locus, "floorplan", { get: () => view.imageState, enumerable: true });
+Object.defineProperty(locus, "view", {
+  get: () => ({ zoom: view.zoom, centerX: view.centerX, centerY: view.centerY, tagLabels: view.tagLabelsShown }),
+  enumerable: true,
+});
+/** Testing hook: where a site point (metres) is drawn, in page CSS pixels. */
+locus.toPage = (x, y) => {
+  const rect = $("floor-canvas").getBoundingClientRect();
+  return [rect.left + view.sx(x), rect.top + view.sy(y)];
+};
 // The legend floats over the map's bottom edge; the floor is fitted above it.
 new ResizeObserver(() => {
   const legend = $("legend");
-  view.setBottomInset(legend.childElementCount ? legend.offsetHeight + 10 : 0);
+  view.setInsets({ bottom: legend.childElementCount ? legend.offsetHeight + 10 : 0 });
 }).observe($("legend"));
 
 // ---------------------------------------------------------------- helpers
@@ -97,47 +118,20 @@ function formatClock(ts) {
   return d.toLocaleTimeString([], { hour12: false, hour: "2-digit", minute: "2-digit", second: "2-digit" });
 }
 
-function el(tag, props = {}, ...children) {
+export function el(tag, props = {}, ...children) {
   const node = document.createElement(tag);
   for (const [k, v] of Object.entries(props)) {
+    if (v === undefined || v === null || v === false) continue;
     if (k === "class") node.className = v;
     else if (k === "dataset") Object.assign(node.dataset, v);
     else if (k === "style") Object.assign(node.style, v);
-    else node.setAttribute(k, v);
+    else node.setAttribute(k, v === true ? "" : v);
   }
-  for (const c of children) node.append(c);
+  for (const c of children) if (c !== null && c !== undefined) node.append(c);
   return node;
 }
 
 // ---------------------------------------------------------------- API key (servers with LOCUS_AUTH on)
-
-const KEY_STORAGE = "locus.key";
-let apiKey = sessionStorage.getItem(KEY_STORAGE);
-
-function authHeaders() {
-  return apiKey ? { Authorization: `Bearer ${apiKey}` } : {};
-}
-
-async function apiFetch(url) {
-  const response = await fetch(url, { headers: { Accept: "application/json", ...authHeaders() }, cache: "no-store" });
-  if (!response.ok) {
-    let detail = "";
-    try { detail = (await response.json()).detail ?? ""; } catch { /* not JSON */ }
-    const error = new Error(`${response.status} ${response.statusText} for ${url}${detail ? `: ${detail}` : ""}`);
-    error.status = response.status;
-    throw error;
-  }
-  return response;
-}
-
-async function getJSON(url) {
-  return (await apiFetch(url)).json();
-}
-
-/** An image the server guards with the key: fetched with it, shown from a blob URL. */
-async function imageObjectUrl(url) {
-  return URL.createObjectURL(await (await apiFetch(url)).blob());
-}
 
 /** Ask for a key (the server answered 401); `refused` when the key given was not accepted. */
 function showSignIn({ refused = false, message = "" } = {}) {
@@ -146,29 +140,53 @@ function showSignIn({ refused = false, message = "" } = {}) {
   const error = $("sign-in-error");
   error.textContent = message || (refused ? "That key was refused (unknown or revoked). Check it and try again." : "");
   error.hidden = !error.textContent;
+  $("sign-in-key").setAttribute("aria-invalid", String(Boolean(error.textContent)));
   setStatus("connecting", "Sign in needed");
   box.hidden = false;
+  // Everything behind the dialog is out of reach of the keyboard and screen readers.
+  for (const node of [document.querySelector(".topbar"), document.querySelector(".layout")]) node.inert = true;
   $("sign-in-key").focus();
+}
+
+function hideSignIn() {
+  $("sign-in").hidden = true;
+  for (const node of [document.querySelector(".topbar"), document.querySelector(".layout")]) node.inert = false;
 }
 
 $("sign-in-form").addEventListener("submit", (event) => {
   event.preventDefault();
   const value = $("sign-in-key").value.trim();
   if (!value) return;
-  apiKey = value;
-  sessionStorage.setItem(KEY_STORAGE, value);
+  setKey(value);
   $("sign-in-key").value = "";
-  $("sign-in").hidden = true;
+  hideSignIn();
   $("sign-out").hidden = false;
   loadSites();
 });
 
 $("sign-out").addEventListener("click", () => {
-  sessionStorage.removeItem(KEY_STORAGE);
-  apiKey = null;
+  setKey(null);
   location.reload();
 });
-$("sign-out").hidden = !apiKey;
+$("sign-out").hidden = !getKey();
+
+/** What this key may do: read keys watch and replay; admin keys also edit. */
+async function loadScope() {
+  try {
+    const me = await getJSON("/api/v1/keys/me");
+    locus.scope = me.scope;
+    const role = $("role");
+    role.hidden = me.auth === "off";
+    role.textContent = me.scope === "admin" ? "admin" : "read only";
+    role.dataset.scope = me.scope;
+    role.title = me.name ? `Signed in with key “${me.name}” (${me.scope}${me.site_id ? `, site ${me.site_id}` : ""})` : "";
+  } catch (error) {
+    locus.scope = "read"; // when in doubt, offer no edits: the server would refuse them anyway
+  }
+  $("mode-edit").hidden = false; // an operator sees the tab and learns why it is read-only
+  $("mode-edit").textContent = locus.scope === "admin" ? "Edit" : "Edit (read only)";
+  editor.setReadOnly(locus.scope !== "admin");
+}
 
 function setParam(name, value) {
   const url = new URL(location.href);
@@ -216,7 +234,8 @@ function applyFix(fix) {
   }
   track.fix = fix;
   track.refTimeS = referenceTimeS(fix);
-  track.trail.push([x, y]);
+  // Each point keeps its fix's method, so a trail shows where the method changed.
+  track.trail.push([x, y, fix.method]);
   if (track.trail.length > TRAIL_LENGTH) track.trail.shift();
   locus.state[fix.tag_id] = fix;
   dirty = true;
@@ -228,6 +247,35 @@ function applyZoneEvent(event) {
   locus.zoneEvents.unshift({ ...event, seq: eventSeq });
   if (locus.zoneEvents.length > EVENT_LOG_LENGTH) locus.zoneEvents.length = EVENT_LOG_LENGTH;
   eventsDirty = true;
+  // Occupancy follows the events between polls of the server's own count.
+  if (event.zone_id) {
+    if (event.event === "enter") {
+      for (const set of occupancy.values()) set.delete(event.tag_id);
+      if (!occupancy.has(event.zone_id)) occupancy.set(event.zone_id, new Set());
+      occupancy.get(event.zone_id).add(event.tag_id);
+    } else if (event.event === "exit") {
+      occupancy.get(event.zone_id)?.delete(event.tag_id);
+    }
+    occupancyChanged();
+  }
+}
+
+function occupancyChanged() {
+  locus.occupancy = Object.fromEntries([...occupancy].map(([z, s]) => [z, [...s].sort()]));
+  panelUrgent = dirty = true;
+}
+
+async function fetchOccupancy(gen) {
+  clearTimeout(occupancyTimer);
+  try {
+    const body = await getJSON(`/api/v1/sites/${enc(locus.siteId)}/occupancy`);
+    if (gen !== generation) return;
+    occupancy = new Map((body.zones ?? []).map((z) => [z.zone_id, new Set(z.tags ?? [])]));
+    occupancyChanged();
+  } catch (error) {
+    console.warn("occupancy:", error.message);
+  }
+  if (gen === generation) occupancyTimer = setTimeout(() => fetchOccupancy(gen), OCCUPANCY_POLL_MS);
 }
 
 /** Sync the log's DOM with locus.zoneEvents: new rows on top, old ones dropped. */
@@ -298,6 +346,7 @@ function noteShedding(message) {
     const note = $("events-missed");
     note.textContent = `${locus.missedZoneEvents} missed`;
     note.hidden = false;
+    fetchOccupancy(generation); // the counts may have moved with the lost events
   }
 }
 
@@ -307,6 +356,7 @@ async function fetchLatest(gen) {
     if (gen !== generation) return;
     const fixes = Array.isArray(body) ? body : body.positions ?? [];
     for (const fix of fixes) applyFix(fix);
+    panelUrgent = true;
   } catch (error) {
     console.warn("latest positions:", error.message);
   }
@@ -327,7 +377,8 @@ function connect({ retry = false } = {}) {
   ws.onopen = () => {
     if (ws !== socket) return;
     // The key goes in the first message, not the URL, so it never lands in an access log.
-    if (apiKey) ws.send(JSON.stringify({ type: "auth", token: apiKey }));
+    const key = getKey();
+    if (key) ws.send(JSON.stringify({ type: "auth", token: key }));
     // Backoff resets once the link proves itself (a frame, or a few quiet seconds),
     // so a server that accepts and drops at once is not hammered.
     stableTimer = setTimeout(() => { if (ws === socket) backoffAttempt = 0; }, 5000);
@@ -335,6 +386,7 @@ function connect({ retry = false } = {}) {
     setStatus("connected", "Connected");
     // Anything that moved while we were away arrives via the latest positions.
     fetchLatest(gen);
+    if (retry) fetchOccupancy(gen);
   };
   ws.onmessage = (event) => {
     if (ws !== socket) return;
@@ -346,7 +398,7 @@ function connect({ retry = false } = {}) {
     if (ws !== socket) return;
     locus.connected = false;
     socket = null;
-    if (event.code === 4401) { showSignIn({ refused: Boolean(apiKey) }); return; }
+    if (event.code === 4401) { showSignIn({ refused: Boolean(getKey()) }); return; }
     if (event.code === 4403) {
       setStatus("reconnecting", "Not allowed");
       showMessage("This key cannot watch this site", event.reason || "Sign out and use a key for this site.");
@@ -385,18 +437,28 @@ function disconnect() {
 
 // ---------------------------------------------------------------- sites and floors
 
+/** The site to open when the URL names none: the one with the newest fix, else the first. */
+function siteInUse(sites) {
+  let best = null;
+  for (const s of sites) {
+    if (s.last_fix_at != null && (best == null || s.last_fix_at > best.last_fix_at)) best = s;
+  }
+  return (best ?? sites[0])?.id;
+}
+
 async function loadSites() {
   let sites;
   try {
     sites = await getJSON("/api/v1/sites");
   } catch (error) {
-    if (error.status === 401) { showSignIn({ refused: Boolean(apiKey) }); return; }
+    if (error.status === 401) { showSignIn({ refused: Boolean(getKey()) }); return; }
     if (error.status === 403) { showSignIn({ message: "That key may not read this server's sites." }); return; }
     setStatus("reconnecting", "Server unreachable");
     showMessage("Cannot reach the server", `Retrying… (${error.message})`);
     setTimeout(loadSites, SITES_POLL_MS);
     return;
   }
+  await loadScope();
   const select = $("site-select");
   fillSiteOptions(sites);
   const wanted = new URL(location.href).searchParams.get("site");
@@ -406,7 +468,7 @@ async function loadSites() {
     setTimeout(loadSites, SITES_POLL_MS);
     return;
   }
-  let siteId = wanted && (sites.some((s) => s.id === wanted) || !sites.length) ? wanted : sites[0]?.id;
+  let siteId = wanted && (sites.some((s) => s.id === wanted) || !sites.length) ? wanted : siteInUse(sites);
   if (wanted && !sites.some((s) => s.id === wanted)) {
     // Keep an unknown ?site= selectable so the error below names it.
     select.append(el("option", { value: wanted }, wanted));
@@ -448,16 +510,19 @@ async function selectSite(siteId) {
   for (const k of Object.keys(locus.state)) delete locus.state[k];
   locus.zoneEvents.length = 0;
   locus.missedZoneEvents = 0;
+  occupancy = new Map();
+  occupancyChanged();
   $("events-missed").hidden = true;
   $("event-log").replaceChildren();
   $("events-empty").hidden = false;
   selectedId = null;
+  setFollow(null);
   locus.siteId = siteId;
   setParam("site", siteId);
   panelUrgent = dirty = true;
 
   try {
-    deployment = await getJSON(`/api/v1/sites/${enc(siteId)}/deployment`);
+    await loadDeployment(siteId);
   } catch (error) {
     if (gen !== generation) return;
     deployment = null;
@@ -468,50 +533,106 @@ async function selectSite(siteId) {
     return;
   }
   if (gen !== generation) return;
-  zonesById = new Map((deployment.zones ?? []).map((z) => [z.id, z]));
-  tagNames = new Map((deployment.tags ?? []).map((t) => [t.id, t.name ?? t.id]));
   document.title = `Locus · ${deployment.site?.name ?? siteId}`;
-
   const floors = deployment.floors ?? [];
   const wantedFloor = new URL(location.href).searchParams.get("floor");
-  renderFloorTabs(floors);
+  renderFloorSwitch(floors);
   selectFloor(floors.some((f) => f.id === wantedFloor) ? wantedFloor : floors[0]?.id ?? null);
+  replay.siteChanged();
+  editor.siteChanged();
   fetchLatest(gen);
+  fetchOccupancy(gen);
   connect();
 }
 
-function renderFloorTabs(floors) {
+async function loadDeployment(siteId) {
+  const response = await apiFetch(`/api/v1/sites/${enc(siteId)}/deployment`);
+  deploymentEtag = response.headers.get("ETag");
+  deployment = await response.json();
+  zonesById = new Map((deployment.zones ?? []).map((z) => [z.id, z]));
+  tagNames = new Map((deployment.tags ?? []).map((t) => [t.id, t.name ?? t.id]));
+}
+
+/** Reload the deployment after an edit (or to resolve a conflict), staying on the floor. */
+async function reloadDeployment() {
+  await loadDeployment(locus.siteId);
+  const floors = deployment.floors ?? [];
+  renderFloorSwitch(floors);
+  const floorId = floors.some((f) => f.id === locus.floorId) ? locus.floorId : floors[0]?.id ?? null;
+  selectFloor(floorId, { keepView: floorId === locus.floorId });
+}
+
+function floorLabel(f) {
+  return f.name || f.id;
+}
+
+/** Tabs for a few floors of one building; a drop-down grouped by building for more. */
+function renderFloorSwitch(floors) {
   const nav = $("floor-tabs");
-  nav.hidden = floors.length < 2;
+  const picker = $("floor-picker");
+  const buildings = new Set(floors.map((f) => f.building ?? ""));
+  const useTabs = floors.length >= 2 && floors.length <= MAX_FLOOR_TABS && buildings.size === 1;
+  nav.hidden = !useTabs;
+  picker.hidden = useTabs || floors.length < 2;
   nav.replaceChildren(
-    ...floors.map((f) =>
+    ...(useTabs ? floors : []).map((f) =>
       el(
         "button",
         { class: "floor-tab", role: "tab", type: "button", "data-testid": "floor-tab", dataset: { floorId: f.id } },
-        f.name || f.id,
-        el("span", { class: "count" }, ""),
+        el("span", { class: "floor-name" }, floorLabel(f)),
+        el("span", { class: "count", "aria-label": "tags on this floor" }, ""),
       ),
     ),
   );
   for (const button of nav.children) button.onclick = () => selectFloor(button.dataset.floorId);
+  // Arrow keys move between tabs, as a tab list should.
+  nav.onkeydown = (event) => {
+    const tabs = [...nav.children];
+    const i = tabs.indexOf(document.activeElement);
+    if (i < 0 || !["ArrowLeft", "ArrowRight"].includes(event.key)) return;
+    const next = tabs[(i + (event.key === "ArrowRight" ? 1 : tabs.length - 1)) % tabs.length];
+    next.focus();
+    next.click();
+  };
+  const select = $("floor-select");
+  const sorted = [...floors].sort((a, b) => String(a.building ?? "").localeCompare(String(b.building ?? ""))
+    || (b.level ?? 0) - (a.level ?? 0));
+  const groups = new Map();
+  for (const f of sorted) {
+    const key = f.building ?? "";
+    if (!groups.has(key)) groups.set(key, []);
+    groups.get(key).push(f);
+  }
+  const options = [];
+  for (const [building, list] of groups) {
+    const opts = list.map((f) => el("option", { value: f.id, dataset: { name: floorLabel(f) } }, floorLabel(f)));
+    options.push(...(buildings.size > 1 ? [el("optgroup", { label: building || "No building" }, ...opts)] : opts));
+  }
+  select.replaceChildren(...(useTabs ? [] : options));
+  select.onchange = () => selectFloor(select.value);
 }
 
-function selectFloor(floorId) {
+function selectFloor(floorId, { keepView = false } = {}) {
+  const changed = floorId !== locus.floorId;
   locus.floorId = floorId;
   const floors = deployment?.floors ?? [];
   const floor = floors.find((f) => f.id === floorId) ?? null;
   if (floors.length > 1) setParam("floor", floorId);
   for (const button of $("floor-tabs").children) {
     button.setAttribute("aria-selected", String(button.dataset.floorId === floorId));
+    button.tabIndex = button.dataset.floorId === floorId ? 0 : -1;
   }
+  if (floorId) $("floor-select").value = floorId;
   const anchors = (deployment?.anchors ?? []).filter((a) => a.floor === floorId);
   const zones = (deployment?.zones ?? []).filter((z) => z.floor === floorId);
   const imageUrl = floor?.floorplan?.image
     ? imageObjectUrl(`/api/v1/sites/${enc(locus.siteId)}/floors/${enc(floorId)}/floorplan`)
     : null;
-  view.setFloor({ floor, anchors, zones, imageUrl });
+  view.setFloor({ floor, anchors, zones, imageUrl, keepView: keepView && !changed });
   if (!floor) showMessage("This site has no floors", "Add a floor to the deployment file to see a floorplan.");
   else showMessage(null);
+  if (changed && locus.following && tracks.get(locus.following)?.fix.floor !== floorId) setFollow(null);
+  editor.floorChanged();
   panelUrgent = dirty = true;
 }
 
@@ -520,8 +641,9 @@ function selectFloor(floorId) {
 const rows = new Map(); // tag_id -> {tr, cells}
 
 function makeRow(id) {
-  const swatch = el("span", { class: "swatch" });
-  const name = el("span", {}, id);
+  const swatch = el("span", { class: "swatch", "aria-hidden": "true" });
+  const name = el("span", { class: "tag-name" }, id);
+  const select = el("button", { type: "button", class: "row-button", "aria-label": `Show ${id} on the map` });
   const cells = {
     swatch,
     tag: el("td", {}, el("div", { class: "tag-id" }, swatch, name)),
@@ -530,20 +652,24 @@ function makeRow(id) {
     acc: el("td", { class: "num" }),
     age: el("td", { class: "num" }),
   };
+  cells.tag.prepend(select);
   const tr = el(
     "tr",
     { "data-testid": "tag-row", dataset: { tagId: id } },
     cells.tag, cells.zone, el("td", {}, cells.method), cells.acc, cells.age,
   );
   tr.title = tagNames.get(id) && tagNames.get(id) !== id ? `${tagNames.get(id)} (${id})` : id;
-  tr.onclick = () => {
+  const choose = () => {
     const track = tracks.get(id);
     if (track && track.fix.floor !== locus.floorId && deployment?.floors?.some((f) => f.id === track.fix.floor)) {
       selectFloor(track.fix.floor);
     }
     selectedId = selectedId === id ? null : id;
+    if (selectedId !== locus.following) setFollow(null);
     panelUrgent = dirty = true;
   };
+  tr.onclick = choose;
+  select.onclick = (event) => { event.stopPropagation(); choose(); };
   return { tr, cells, last: {} };
 }
 
@@ -580,6 +706,7 @@ function refreshPanel(nowS) {
     }
     row.tr.classList.toggle("stale", ageS > STALE_AFTER_S);
     row.tr.classList.toggle("selected", id === selectedId);
+    row.tr.setAttribute("aria-selected", String(id === selectedId));
     row.tr.classList.toggle("other-floor", fix.floor !== locus.floorId);
     row.tr.dataset.floor = fix.floor ?? "";
     row.tr.dataset.zoneId = fix.zone_id ?? "";
@@ -589,24 +716,48 @@ function refreshPanel(nowS) {
   }
   refreshDetail(nowS);
   $("tag-count").textContent = String(ids.length);
+  // Bound to the same tracks the map draws: never "no fixes" beside a map with tags.
   $("tags-empty").hidden = ids.length > 0;
   for (const button of $("floor-tabs").children) {
     const n = floorCounts.get(button.dataset.floorId) ?? 0;
     button.querySelector(".count").textContent = n ? String(n) : "";
   }
-  refreshLegend(methodCounts);
+  for (const option of $("floor-select").querySelectorAll("option")) {
+    const n = floorCounts.get(option.value) ?? 0;
+    const text = n ? `${option.dataset.name} · ${n} tag${n === 1 ? "" : "s"}` : option.dataset.name;
+    if (option.textContent !== text) option.textContent = text;
+  }
+  refreshZones();
+  if (locus.mode === "live") refreshLegend(methodCounts);
+}
+
+let zonesKey = "";
+function refreshZones() {
+  const zones = (deployment?.zones ?? []).filter((z) => z.floor === locus.floorId);
+  const items = zones.map((z) => [z.id, z.name || z.id, occupancy.get(z.id)?.size ?? 0]);
+  const key = JSON.stringify(items);
+  if (key === zonesKey) return;
+  zonesKey = key;
+  $("zone-list").replaceChildren(...items.map(([id, name, n], i) => el(
+    "li",
+    { "data-testid": "zone-count", dataset: { zoneId: id, count: String(n) } },
+    el("span", { class: "swatch square", style: { background: view.zoneColour(zones.indexOf(zones[i])) }, "aria-hidden": "true" }),
+    el("span", { class: "zone-name" }, name),
+    el("span", { class: n ? "badge" : "badge zero" }, `${n}`, el("span", { class: "visually-hidden" }, n === 1 ? " tag" : " tags")),
+  )));
+  $("zones-empty").hidden = zones.length > 0;
 }
 
 let detailKey = "";
-/** The card for the selected tag: where, how, and from which anchors. */
+/** The card for the selected tag: where, how, and from which anchors; with Follow. */
 function refreshDetail(nowS) {
   const box = $("tag-detail");
-  const track = selectedId ? tracks.get(selectedId) : null;
+  const track = selectedId && locus.mode === "live" ? tracks.get(selectedId) : null;
   if (!track) { box.hidden = true; detailKey = ""; return; }
   const f = track.fix;
   const zone = f.zone_id ? zonesById.get(f.zone_id)?.name ?? f.zone_id : "—";
   const fmt = (v) => (Number.isFinite(Number(v)) ? Number(v).toFixed(2) : "—");
-  const rows = [
+  const items = [
     ["Position", `${fmt(f.x_m)}, ${fmt(f.y_m)}, ${fmt(f.z_m)} m`],
     ["Floor", f.floor ?? "—"],
     ["Zone", zone],
@@ -616,16 +767,34 @@ function refreshDetail(nowS) {
     ["NLOS", (f.nlos_anchors ?? []).join(" ") || "—"],
     ["Age", formatAge(Math.max(0, nowS - track.refTimeS))],
   ];
-  const key = JSON.stringify([selectedId, rows]);
+  const following = locus.following === selectedId;
+  const key = JSON.stringify([selectedId, items, following]);
   if (key === detailKey) return;
   detailKey = key;
   const name = tagNames.get(selectedId);
   const title = el("h3", {}, el("span", { class: "swatch", style: { background: methodColor(f.method) } }), selectedId);
   if (name && name !== selectedId) title.append(el("span", { class: "sub" }, name));
+  const follow = el("button", { type: "button", class: "link-button follow", "data-testid": "follow",
+    "aria-pressed": String(following) }, following ? "Stop following" : "Follow");
+  const id = selectedId;
+  follow.onclick = () => setFollow(following ? null : id);
   const dl = el("dl");
-  for (const [k, v] of rows) dl.append(el("dt", {}, k), el("dd", k === "NLOS" && v !== "—" ? { class: "nlos" } : {}, v));
-  box.replaceChildren(title, dl);
+  for (const [k, v] of items) dl.append(el("dt", {}, k), el("dd", k === "NLOS" && v !== "—" ? { class: "nlos" } : {}, v));
+  const hadFocus = box.contains(document.activeElement);
+  box.replaceChildren(title, dl, follow);
+  if (hadFocus) follow.focus();
   box.hidden = false;
+}
+
+/** Keep the map centred on a tag (null: stop). Panning by hand stops it too. */
+function setFollow(tagId) {
+  locus.following = tagId;
+  const note = $("follow-note");
+  note.hidden = !tagId;
+  note.textContent = tagId ? `Following ${tagId}` : "";
+  if (tagId && view.zoom < 2) view.zoomAt(view.midX, view.midY, 2 / view.zoom);
+  detailKey = "";
+  panelUrgent = dirty = true;
 }
 
 let legendKey = "";
@@ -639,17 +808,22 @@ function refreshLegend(methodCounts) {
   const key = JSON.stringify([methods.map((m) => [m, methodCounts.get(m)]), [...roles].sort()]);
   if (key === legendKey) return;
   legendKey = key;
+  setLegend(methods.map((m) => [m, methodCounts.get(m)]), roles);
+}
+
+/** The legend: fix methods (with counts) and anchor roles. Replay shows its own methods. */
+function setLegend(methods, roles = new Set()) {
   const items = [];
   if (methods.length) {
     items.push(el("div", { class: "legend-title" }, "Fix method"));
-    for (const m of methods) {
+    for (const [m, n] of methods) {
       items.push(
         el(
           "div",
           { class: "legend-item", "data-testid": "legend-item", dataset: { method: m } },
           el("span", { class: "swatch", style: { background: methodColor(m) } }),
           String(m),
-          el("span", { class: "n" }, String(methodCounts.get(m))),
+          n != null ? el("span", { class: "n" }, String(n)) : null,
         ),
       );
     }
@@ -663,32 +837,171 @@ function refreshLegend(methodCounts) {
   $("legend").replaceChildren(...items);
 }
 
+// ---------------------------------------------------------------- modes
+
+const context = {
+  view,
+  get siteId() { return locus.siteId; },
+  get floorId() { return locus.floorId; },
+  get deployment() { return deployment; },
+  get etag() { return deploymentEtag; },
+  get tagIds() {
+    return [...new Set([...(deployment?.tags ?? []).map((t) => t.id), ...tracks.keys()])].sort();
+  },
+  redraw() { dirty = true; },
+  el,
+  selectFloor,
+  reloadDeployment,
+  setLegend,
+  showSignIn,
+};
+const replay = createReplay(context);
+const editor = createEditor(context);
+
+function setMode(mode) {
+  if (!["live", "replay", "edit"].includes(mode)) mode = "live";
+  if (mode === locus.mode && document.body.dataset.mode === mode) return;
+  const previous = locus.mode;
+  if (previous === "replay") replay.leave();
+  if (previous === "edit") editor.leave();
+  locus.mode = mode;
+  document.body.dataset.mode = mode;
+  for (const b of document.querySelectorAll(".modes .mode")) b.setAttribute("aria-pressed", String(b.dataset.mode === mode));
+  for (const section of document.querySelectorAll("[data-panel]")) section.hidden = section.dataset.panel !== mode;
+  setParam("mode", mode === "live" ? null : mode);
+  legendKey = "";
+  $("legend").replaceChildren();
+  if (mode === "replay") replay.enter();
+  if (mode === "edit") editor.enter();
+  if (mode !== "live") setFollow(null);
+  panelUrgent = dirty = true;
+}
+for (const b of document.querySelectorAll(".modes .mode")) b.onclick = () => setMode(b.dataset.mode);
+
+// ---------------------------------------------------------------- map interaction
+
+const canvas = $("floor-canvas");
+const pointers = new Map(); // pointerId -> {x, y}
+let drag = null;            // {x, y, moved, pinch, handled}
+
+function localPoint(event) {
+  const rect = canvas.getBoundingClientRect();
+  return [event.clientX - rect.left, event.clientY - rect.top];
+}
+
+canvas.addEventListener("pointerdown", (event) => {
+  const [px, py] = localPoint(event);
+  pointers.set(event.pointerId, { x: px, y: py });
+  canvas.setPointerCapture(event.pointerId);
+  if (pointers.size === 2) {
+    const [a, b] = [...pointers.values()];
+    drag = { pinch: Math.hypot(a.x - b.x, a.y - b.y), moved: true };
+    return;
+  }
+  // The editor takes the pointer when it grabs something (an anchor, a vertex) or draws.
+  const handled = locus.mode === "edit" && editor.pointerDown(px, py, event);
+  drag = { x: px, y: py, moved: false, handled };
+});
+
+canvas.addEventListener("pointermove", (event) => {
+  const [px, py] = localPoint(event);
+  if (locus.mode === "edit") editor.pointerHover(px, py);
+  if (!pointers.has(event.pointerId) || !drag) return;
+  pointers.set(event.pointerId, { x: px, y: py });
+  if (drag.pinch != null && pointers.size === 2) {
+    const [a, b] = [...pointers.values()];
+    const d = Math.hypot(a.x - b.x, a.y - b.y);
+    if (drag.pinch > 0) view.zoomAt((a.x + b.x) / 2, (a.y + b.y) / 2, d / drag.pinch);
+    drag.pinch = d;
+    return;
+  }
+  if (drag.handled) { editor.pointerMove(px, py, event); return; }
+  const dx = px - drag.x, dy = py - drag.y;
+  if (!drag.moved && Math.hypot(dx, dy) < 4) return;
+  drag.moved = true;
+  if (locus.following) setFollow(null);
+  view.panBy(dx, dy);
+  drag.x = px;
+  drag.y = py;
+});
+
+function endPointer(event) {
+  const [px, py] = localPoint(event);
+  pointers.delete(event.pointerId);
+  const d = drag;
+  if (pointers.size === 0) drag = null;
+  if (!d || d.pinch != null) return;
+  if (d.handled) { editor.pointerUp(px, py, event); return; }
+  if (d.moved) return;
+  // A click, not a drag.
+  if (locus.mode === "edit") { editor.click(px, py, event); return; }
+  if (locus.mode === "live") {
+    const visible = [...tracks.values()].filter((t) => t.fix.floor === locus.floorId);
+    selectedId = view.pick(visible, px, py);
+    if (selectedId !== locus.following) setFollow(null);
+    panelUrgent = dirty = true;
+  }
+}
+canvas.addEventListener("pointerup", endPointer);
+canvas.addEventListener("pointercancel", (event) => { pointers.delete(event.pointerId); drag = null; });
+canvas.addEventListener("dblclick", (event) => {
+  if (locus.mode === "edit" && editor.doubleClick(...localPoint(event))) return;
+  view.zoomAt(...localPoint(event), 2);
+});
+canvas.addEventListener("wheel", (event) => {
+  event.preventDefault();
+  const [px, py] = localPoint(event);
+  view.zoomAt(px, py, Math.exp(-event.deltaY * (event.deltaMode === 1 ? 0.05 : 0.0015)));
+}, { passive: false });
+canvas.addEventListener("keydown", (event) => {
+  const step = 60;
+  const moves = { ArrowLeft: [step, 0], ArrowRight: [-step, 0], ArrowUp: [0, step], ArrowDown: [0, -step] };
+  if (event.key === "+" || event.key === "=") view.zoomAt(view.midX, view.midY, 1.4);
+  else if (event.key === "-") view.zoomAt(view.midX, view.midY, 1 / 1.4);
+  else if (event.key === "0") view.resetView();
+  else if (moves[event.key]) { setFollow(null); view.panBy(...moves[event.key]); }
+  else return;
+  event.preventDefault();
+});
+$("zoom-in").onclick = () => view.zoomAt(view.midX, view.midY, 1.4);
+$("zoom-out").onclick = () => view.zoomAt(view.midX, view.midY, 1 / 1.4);
+$("zoom-fit").onclick = () => { setFollow(null); view.resetView(); };
+
+document.addEventListener("keydown", (event) => {
+  if (event.key === "Enter" && locus.mode === "edit" && event.target === canvas && editor.keyEnter()) {
+    event.preventDefault();
+    return;
+  }
+  if (event.key !== "Escape") return;
+  if (locus.mode === "edit" && editor.escape()) return;
+  if (selectedId) { selectedId = null; setFollow(null); panelUrgent = dirty = true; }
+});
+
 // ---------------------------------------------------------------- render loop
 
 let lastFrameMs = performance.now();
 let lastPanelMs = 0;
 let rateWindowStartMs = performance.now();
 let rateWindowFixes = 0;
-
-$("floor-canvas").addEventListener("click", (event) => {
-  const rect = event.currentTarget.getBoundingClientRect();
-  const visible = [...tracks.values()].filter((t) => t.fix.floor === locus.floorId);
-  selectedId = view.pick(visible, event.clientX - rect.left, event.clientY - rect.top);
-  panelUrgent = dirty = true;
-});
-
-document.addEventListener("keydown", (event) => {
-  if (event.key === "Escape" && selectedId) { selectedId = null; panelUrgent = dirty = true; }
-});
+let reportedError = false;
 
 function frame(nowMs) {
+  requestAnimationFrame(frame); // first, so that one bad frame never stops the loop
+  try {
+    paint(nowMs);
+  } catch (error) {
+    if (!reportedError) { reportedError = true; console.error("dashboard frame:", error); }
+    throw error;
+  }
+}
+
+function paint(nowMs) {
   const dtMs = Math.min(250, nowMs - lastFrameMs);
   lastFrameMs = nowMs;
   const nowS = Date.now() / 1000;
   const k = 1 - Math.exp(-dtMs / EASE_TAU_MS);
   let moving = false;
   const visible = [];
-  const occupied = new Set();
   for (const t of tracks.values()) {
     if (t.fix.floor !== locus.floorId) continue;
     const x = Number(t.fix.x_m), y = Number(t.fix.y_m);
@@ -697,12 +1010,26 @@ function frame(nowMs) {
     else { t.dispX = x; t.dispY = y; }
     const stale = nowS - t.refTimeS > STALE_AFTER_S;
     if (t.stale !== stale) { t.stale = stale; dirty = true; }
-    if (t.fix.zone_id) occupied.add(t.fix.zone_id);
     visible.push(t);
   }
-  if (dirty || moving) {
+  if (locus.mode === "live" && locus.following) {
+    const t = tracks.get(locus.following);
+    if (t && t.fix.floor === locus.floorId) view.centerOn(t.dispX, t.dispY);
+  }
+  if (locus.mode === "replay") {
+    if (replay.tick(nowMs) || dirty) {
+      view.draw(replay.visibleTracks(), { occupancy: new Map() });
+      dirty = false;
+    }
+  } else if (locus.mode === "edit") {
+    if (dirty) {
+      view.draw([], { overlay: editor.overlay });
+      dirty = false;
+    }
+  } else if (dirty || moving) {
     const t0 = performance.now();
-    view.draw(visible, { selectedId, occupied });
+    const counts = new Map([...occupancy].map(([z, s]) => [z, s.size]));
+    view.draw(visible, { selectedId, occupancy: counts });
     // Exponential average of paint time, for the curious (and the perf check).
     locus.stats.drawMs = 0.9 * locus.stats.drawMs + 0.1 * (performance.now() - t0);
     dirty = false;
@@ -710,11 +1037,11 @@ function frame(nowMs) {
   if (panelUrgent || nowMs - lastPanelMs >= PANEL_REFRESH_MS) {
     // Ages tick even without new fixes, so the panel refreshes on a clock, not on data.
     const t0 = performance.now();
-    refreshPanel(nowS);
     panelUrgent = false;
+    lastPanelMs = nowMs;
+    refreshPanel(nowS);
     if (eventsDirty) { refreshEventLog(); eventsDirty = false; }
     locus.stats.panelMs = 0.8 * locus.stats.panelMs + 0.2 * (performance.now() - t0);
-    lastPanelMs = nowMs;
   }
   if (nowMs - rateWindowStartMs >= 1000) {
     const rate = ((locus.fixesReceived - rateWindowFixes) * 1000) / (nowMs - rateWindowStartMs);
@@ -722,8 +1049,9 @@ function frame(nowMs) {
     rateWindowFixes = locus.fixesReceived;
     rateWindowStartMs = nowMs;
   }
-  requestAnimationFrame(frame);
 }
 
+setMode(new URL(location.href).searchParams.get("mode") ?? "live");
 requestAnimationFrame(frame);
 loadSites();
+export { ApiError };

@@ -85,20 +85,20 @@ LAUNCH_ARGS = [
 
 
 
-def uwb_report(tag_id: str, x_m: float, y_m: float, timestamp: float) -> dict:
+def uwb_report(tag_id: str, x_m: float, y_m: float, timestamp: float, *, site_id: str = SITE_ID) -> dict:
     """A noiseless report from a tag at (x_m, y_m, TAG_Z_M) to every anchor."""
     tag_m = (x_m, y_m, TAG_Z_M)
     ranges = [
         {"anchor_id": a["id"], "distance_m": round(math.dist((a["x_m"], a["y_m"], a["z_m"]), tag_m), 4)}
         for a in ANCHORS
     ]
-    return {"tag_id": tag_id, "site_id": SITE_ID, "timestamp": timestamp, "ranges": ranges}
+    return {"tag_id": tag_id, "site_id": site_id, "timestamp": timestamp, "ranges": ranges}
 
 
-def uwb_reports(tag_id: str, x_m: float, y_m: float, *, count: int = 5) -> list[dict]:
+def uwb_reports(tag_id: str, x_m: float, y_m: float, *, count: int = 5, site_id: str = SITE_ID) -> list[dict]:
     """`count` reports, 0.1 s apart and ending now, from a tag standing still."""
     now = time.time()
-    return [uwb_report(tag_id, x_m, y_m, now - 0.1 * (count - 1 - i)) for i in range(count)]
+    return [uwb_report(tag_id, x_m, y_m, now - 0.1 * (count - 1 - i), site_id=site_id) for i in range(count)]
 
 
 # The server's admin key, as the API calls of these tests send it (set by `_auth`).
@@ -123,7 +123,7 @@ def post_uwb(base_url: str, reports: list[dict]) -> None:
 
 
 def walk(base_url: str, tag_id: str, start: tuple[float, float], end: tuple[float, float], *,
-         speed_m_s: float = 2.0, rate_hz: float = 10.0) -> None:
+         speed_m_s: float = 2.0, rate_hz: float = 10.0, site_id: str = SITE_ID) -> None:
     """Report a tag walking from start to end in real time, then standing at the end.
 
     Real time keeps the timestamps plausible for a tracking filter: no jump faster than
@@ -134,7 +134,7 @@ def walk(base_url: str, tag_id: str, start: tuple[float, float], end: tuple[floa
         f = min(1.0, i / steps)
         x_m = start[0] + f * (end[0] - start[0])
         y_m = start[1] + f * (end[1] - start[1])
-        post_uwb(base_url, [uwb_report(tag_id, x_m, y_m, time.time())])
+        post_uwb(base_url, [uwb_report(tag_id, x_m, y_m, time.time(), site_id=site_id)])
         time.sleep(1.0 / rate_hz)
 
 
@@ -249,7 +249,7 @@ def test_live_tags_zone_events_and_reconnect(
     frames_before = page.evaluate("window.locus.framesReceived")
     page.evaluate("window.locus.dropConnection()")
     walk(base_url, TAG_EAST, (6.0, 1.5), (6.5, 1.0))
-    page.wait_for_function("window.locus.reconnects >= 1 && window.locus.connected", timeout=WAIT_MS)
+    page.wait_for_function("() => window.locus.reconnects >= 1 && window.locus.connected", timeout=WAIT_MS)
     expect(page.get_by_test_id("connection-status")).to_have_attribute("data-state", "connected")
     wait_for_tag_near(page, TAG_EAST, 6.5, 1.0)
 
@@ -335,7 +335,7 @@ def test_floorplan_image_is_drawn_when_the_floor_has_one(
     with page.expect_response(lambda r: r.url.endswith("/floors/p0/floorplan")) as floorplan:
         open_dashboard(page, base_url, site_id)
     assert floorplan.value.status == 200
-    page.wait_for_function("window.locus.floorplan === 'loaded'", timeout=WAIT_MS)
+    page.wait_for_function("() => window.locus.floorplan === 'loaded'", timeout=WAIT_MS)
     page.screenshot(path=str(screenshot_dir / "dashboard-floorplan-image.png"))
     assert page_errors == []
 
@@ -355,7 +355,7 @@ def test_a_floor_without_an_uploaded_image_falls_back_to_walls(
     }
     put_deployment(live_server.base_url, site_id, document)
     open_dashboard(page, live_server.base_url, site_id)
-    page.wait_for_function("window.locus.floorplan === 'error'", timeout=WAIT_MS)
+    page.wait_for_function("() => window.locus.floorplan === 'error'", timeout=WAIT_MS)
     assert page_errors == []
 
 
@@ -443,3 +443,414 @@ def test_interactive_docs_work_offline(browser: Browser, live_server, screenshot
         [u for u in requested if not u.startswith(live_server.base_url)]
     assert errors == []
     context.close()
+
+
+# ---------------------------------------------------------------- helpers for the new screens
+
+def site_document(site_id: str, *, zones: list[dict] | None = None) -> dict:
+    """The two-room flat of DEPLOYMENT as another site (tags are global, so none are listed)."""
+    return {**DEPLOYMENT, "site": {"id": site_id, "name": f"Flat {site_id}"}, "tags": [],
+            "zones": DEPLOYMENT["zones"] if zones is None else zones}
+
+
+def page_point(page: Page, x_m: float, y_m: float) -> tuple[float, float]:
+    """Where the map draws a site point, in page pixels."""
+    px, py = page.evaluate("([x, y]) => window.locus.toPage(x, y)", [x_m, y_m])
+    return px, py
+
+
+def click_site(page: Page, x_m: float, y_m: float) -> None:
+    page.mouse.click(*page_point(page, x_m, y_m))
+
+
+def drag_site(page: Page, start: tuple[float, float], end: tuple[float, float]) -> None:
+    page.mouse.move(*page_point(page, *start))
+    page.mouse.down()
+    page.mouse.move(*page_point(page, *end), steps=8)
+    page.mouse.up()
+
+
+def open_mode(page: Page, base_url: str, site_id: str, mode: str) -> None:
+    page.goto(f"{base_url}/?site={site_id}&mode={mode}")
+    expect(page.get_by_test_id("connection-status")).to_have_attribute("data-state", "connected", timeout=WAIT_MS)
+    page.wait_for_function("id => window.locus.siteId === id && window.locus.floorId !== null", arg=site_id)
+
+
+def deployment_of(base_url: str, site_id: str) -> dict:
+    response = httpx.get(f"{base_url}/api/v1/sites/{site_id}/deployment", headers=AUTH, timeout=10)
+    assert response.status_code == 200, response.text
+    return response.json()
+
+
+def no_horizontal_overflow(page: Page) -> int:
+    return page.evaluate("document.documentElement.scrollWidth - window.innerWidth")
+
+
+def clipped(page: Page, selector: str) -> list[str]:
+    """Texts of the elements matching ``selector`` that are cut off (ellipsis or hidden)."""
+    return page.evaluate(
+        """sel => [...document.querySelectorAll(sel)]
+             .filter(e => e.offsetParent !== null && e.scrollWidth > e.clientWidth + 1)
+             .map(e => e.textContent)""",
+        selector,
+    )
+
+
+# ---------------------------------------------------------------- live map
+
+@pytest.mark.parametrize("width", [390, 768, 1440])
+def test_no_horizontal_overflow_at_phone_tablet_and_desktop_widths(
+    browser: Browser, live_server, deployed: str, screenshot_dir: Path, width: int
+) -> None:
+    """Nothing runs off sideways, the connection state and tag ids read whole and the method
+    column stays, in every mode."""
+    errors: list[str] = []
+    context = browser.new_context(viewport={"width": width, "height": 844 if width < 500 else 900})
+    signed_in(context, live_server.admin_key)
+    page = context.new_page()
+    page.on("pageerror", lambda error: errors.append(str(error)))
+    post_uwb(deployed, uwb_reports(TAG_WEST, 2.0, 1.5) + uwb_reports(TAG_EAST, 6.0, 1.5))
+    open_dashboard(page, deployed)
+    wait_for_tag_near(page, TAG_EAST, 6.0, 1.5)
+    expect(page.get_by_test_id("tag-row")).to_have_count(2, timeout=WAIT_MS)
+    expect(page.get_by_test_id("tags-empty")).to_be_hidden()
+    page.wait_for_timeout(300)  # a few frames: labels placed, panel refreshed
+    assert no_horizontal_overflow(page) <= 0
+    assert clipped(page, ".status-text") == []
+    assert clipped(page, ".tag-name") == []
+    expect(page.locator(".method-pill").first).to_be_visible()
+    expect(page.locator(".method-pill").first).to_have_text("uwb")
+    # Tag labels never sit on zone names or on each other: both are drawn here.
+    assert page.evaluate("window.locus.view.tagLabels") == 2
+    page.screenshot(path=str(screenshot_dir / f"dashboard-live-{width}.png"), full_page=True)
+    for mode in ("replay", "edit"):
+        page.get_by_test_id(f"mode-{mode}").click()
+        expect(page.locator(f'[data-panel="{mode}"]')).to_be_visible()
+        assert no_horizontal_overflow(page) <= 0, mode
+        page.screenshot(path=str(screenshot_dir / f"dashboard-{mode}-{width}.png"), full_page=True)
+    assert errors == []
+    context.close()
+
+
+def test_many_floors_get_a_drop_down_that_fits_a_phone(
+    browser: Browser, live_server, screenshot_dir: Path
+) -> None:
+    site_id = "dash-tower"
+    floors = [{"id": f"L{k}", "level": k, "building": "Tower" if k < 10 else "Annex", "name": f"Level {k}",
+               "walls": [{"from": [0.0, 0.0], "to": [8.0, 0.0]}, {"from": [8.0, 0.0], "to": [8.0, 3.0]}]}
+              for k in range(13)]
+    anchors = [{**a, "floor": "L7"} for a in ANCHORS]
+    put_deployment(live_server.base_url, site_id, {"version": 1, "site": {"id": site_id, "name": "Tower"},
+                                                   "floors": floors, "anchors": anchors})
+    errors: list[str] = []
+    context = browser.new_context(viewport={"width": 390, "height": 844})
+    signed_in(context, live_server.admin_key)
+    page = context.new_page()
+    page.on("pageerror", lambda error: errors.append(str(error)))
+    open_dashboard(page, live_server.base_url, site_id)
+    picker = page.get_by_test_id("floor-select")
+    expect(picker).to_be_visible()
+    expect(page.get_by_test_id("floor-tab")).to_have_count(0)
+    assert picker.locator("option").count() == 13
+    assert picker.locator("optgroup").count() == 2  # one per building
+    post_uwb(live_server.base_url, [{**r, "tag_id": "tower-t1"} for r in
+                                    uwb_reports("tower-t1", 3.0, 1.5, site_id=site_id)])
+    # The tag is on level 7: its option says so, and choosing it shows the tag.
+    expect(picker.locator('option[value="L7"]')).to_have_text("Level 7 · 1 tag", timeout=WAIT_MS)
+    picker.select_option("L7")
+    page.wait_for_function("() => window.locus.floorId === 'L7'")
+    assert "floor=L7" in page.url
+    assert no_horizontal_overflow(page) <= 0
+    page.screenshot(path=str(screenshot_dir / "dashboard-13-floors-390.png"), full_page=True)
+    assert errors == []
+    context.close()
+
+
+def test_pan_zoom_and_follow_a_tag(page: Page, page_errors: list[str], deployed: str, screenshot_dir: Path) -> None:
+    base_url = deployed
+    post_uwb(base_url, uwb_reports(TAG_EAST, 6.0, 1.5))
+    open_dashboard(page, base_url)
+    wait_for_tag_near(page, TAG_EAST, 6.0, 1.5)
+    view = lambda: page.evaluate("window.locus.view")  # noqa: E731
+    assert view()["zoom"] == 1
+    page.get_by_test_id("zoom-in").click()
+    assert view()["zoom"] == pytest.approx(1.4)
+    page.mouse.move(*page_point(page, 2.0, 1.5))
+    page.mouse.wheel(0, -400)
+    page.wait_for_function("() => window.locus.view.zoom > 1.5")
+    # The point under the pointer stays put while zooming.
+    assert page_point(page, 2.0, 1.5) == pytest.approx(page.evaluate("[...window.locus.toPage(2, 1.5)]"), abs=1)
+    before = view()["centerX"]
+    drag_site(page, (2.0, 1.5), (1.0, 1.5))
+    assert view()["centerX"] == pytest.approx(before + 1.0, abs=0.05)  # dragged 1 m west: the view moved east
+    page.get_by_test_id("zoom-fit").click()
+    assert view()["zoom"] == 1
+
+    page.locator(f'[data-testid="tag-row"][data-tag-id="{TAG_EAST}"]').click()
+    page.get_by_test_id("follow").click()
+    expect(page.get_by_test_id("follow-note")).to_contain_text(TAG_EAST)
+    page.wait_for_function("() => Math.abs(window.locus.view.centerX - 6) < 0.1")
+    walk(base_url, TAG_EAST, (6.0, 1.5), (7.0, 2.2))
+    wait_for_tag_near(page, TAG_EAST, 7.0, 2.2)
+    page.wait_for_function("() => Math.hypot(window.locus.view.centerX - 7, window.locus.view.centerY - 2.2) < 0.3")
+    page.screenshot(path=str(screenshot_dir / "dashboard-follow.png"))
+    page.get_by_test_id("follow").click()
+    expect(page.get_by_test_id("follow-note")).to_be_hidden()
+    assert page_errors == []
+
+
+def test_root_opens_the_site_in_use(page: Page, page_errors: list[str], live_server, deployed: str) -> None:
+    """`/` without ?site= opens the site whose newest fix is newest, not the first by name."""
+    put_deployment(live_server.base_url, "aaa-idle", site_document("aaa-idle"))
+    post_uwb(deployed, uwb_reports(TAG_WEST, 2.0, 1.5))
+    page.goto(f"{deployed}/")
+    expect(page.get_by_test_id("connection-status")).to_have_attribute("data-state", "connected", timeout=WAIT_MS)
+    assert page.evaluate("window.locus.siteId") == SITE_ID
+    expect(page.locator("#site-select")).to_have_value(SITE_ID)
+    assert page_errors == []
+
+
+# ---------------------------------------------------------------- deployment editor
+
+def test_editing_an_anchor_persists_after_reload(
+    page: Page, page_errors: list[str], live_server, screenshot_dir: Path
+) -> None:
+    base_url = live_server.base_url
+    site_id = "dash-edit"
+    put_deployment(base_url, site_id, site_document(site_id))
+    open_mode(page, base_url, site_id, "edit")
+    expect(page.get_by_test_id("editor")).to_be_visible()
+
+    # Click an anchor, type new coordinates, save.
+    click_site(page, 7.8, 0.2)
+    form = page.get_by_test_id("anchor-form")
+    expect(form).to_be_visible()
+    expect(form.get_by_label("Id", exact=True)).to_have_value("DA2")
+    form.get_by_label("x, m").fill("7.5")
+    form.get_by_label("z, m").fill("2.4")
+    form.get_by_test_id("item-save").click()
+    expect(page.get_by_test_id("editor-message")).to_contain_text("DA2 saved", timeout=WAIT_MS)
+    # Drag another one.
+    drag_site(page, (0.2, 0.2), (1.0, 0.6))
+    page.wait_for_function("() => window.locus.editor.saves >= 2 && !window.locus.editor.busy", timeout=WAIT_MS)
+    expect(page.get_by_test_id("editor-message")).to_contain_text("DA1 moved")
+
+    page.reload()
+    expect(page.get_by_test_id("connection-status")).to_have_attribute("data-state", "connected", timeout=WAIT_MS)
+    anchors = {a["id"]: a for a in deployment_of(base_url, site_id)["anchors"]}
+    assert (anchors["DA2"]["x_m"], anchors["DA2"]["y_m"], anchors["DA2"]["z_m"]) == (7.5, 0.2, 2.4)
+    assert math.dist((anchors["DA1"]["x_m"], anchors["DA1"]["y_m"]), (1.0, 0.6)) < 0.1
+    # The reloaded page shows the stored values.
+    click_site(page, 7.5, 0.2)
+    expect(form.get_by_label("x, m")).to_have_value("7.5")
+    expect(form.get_by_label("z, m")).to_have_value("2.4")
+    page.screenshot(path=str(screenshot_dir / "editor-anchor.png"))
+
+    # A refused edit says why, beside the field: DA1 holds index 0 already.
+    form.get_by_label("Index").fill("0")
+    form.get_by_test_id("item-save").click()
+    error = page.locator('[data-testid="field-error"][data-field="index"]')
+    expect(error).to_be_visible(timeout=WAIT_MS)
+    expect(form.get_by_label("Index")).to_have_attribute("aria-invalid", "true")
+    page.screenshot(path=str(screenshot_dir / "editor-validation.png"))
+    form.get_by_label("Index").fill("1")
+
+    # Someone else edits the site meanwhile: the save is refused (412) and explained.
+    other = httpx.put(f"{base_url}/api/v1/sites/{site_id}/anchors/DA4", headers=AUTH, timeout=10,
+                      json={**anchors["DA4"], "z_m": 2.2})
+    assert other.status_code == 200, other.text
+    form.get_by_label("x, m").fill("7.4")
+    form.get_by_test_id("item-save").click()
+    message = page.get_by_test_id("editor-message")
+    expect(message).to_contain_text("Someone else changed this site", timeout=WAIT_MS)
+    page.screenshot(path=str(screenshot_dir / "editor-conflict.png"))
+    assert {a["id"]: a for a in deployment_of(base_url, site_id)["anchors"]}["DA2"]["x_m"] == 7.5
+    page.get_by_test_id("conflict-reload").click()
+    click_site(page, 7.5, 0.2)
+    form.get_by_label("x, m").fill("7.4")
+    form.get_by_test_id("item-save").click()
+    expect(message).to_contain_text("DA2 saved", timeout=WAIT_MS)
+    stored = {a["id"]: a for a in deployment_of(base_url, site_id)["anchors"]}
+    assert stored["DA2"]["x_m"] == 7.4 and stored["DA4"]["z_m"] == 2.2  # both edits kept
+    assert page_errors == []
+
+
+def test_a_drawn_zone_produces_zone_events(
+    page: Page, page_errors: list[str], live_server, screenshot_dir: Path
+) -> None:
+    base_url = live_server.base_url
+    site_id = "dash-zone"
+    tag_id = "zone-walker"
+    put_deployment(base_url, site_id, site_document(site_id, zones=[DEPLOYMENT["zones"][0]]))
+    open_mode(page, base_url, site_id, "edit")
+    page.get_by_test_id("tool-zone").click()
+    corners = [(5.0, 0.5), (7.5, 0.5), (7.5, 2.5), (5.0, 2.5)]
+    for corner in corners:
+        click_site(page, *corner)
+    click_site(page, *corners[0])  # back on the first corner closes the zone
+    form = page.get_by_test_id("zone-form")
+    expect(form).to_be_visible()
+    form.get_by_label("Name").fill("Desk corner")
+    form.get_by_label("DA2").check()
+    form.get_by_label("DA3").check()
+    form.get_by_test_id("item-save").click()
+    expect(page.get_by_test_id("editor-message")).to_contain_text("Zone Z1 added", timeout=WAIT_MS)
+    zones = {z["id"]: z for z in deployment_of(base_url, site_id)["zones"]}
+    assert zones["Z1"]["name"] == "Desk corner" and zones["Z1"]["los_set"] == ["DA2", "DA3"]
+    for got, want in zip(zones["Z1"]["polygon"], corners):
+        assert math.dist(got, want) < 0.05
+    # A wall drawn with two clicks is stored on the floor.
+    page.get_by_test_id("tool-wall").click()
+    click_site(page, 4.0, 0.0)
+    click_site(page, 4.0, 1.2)
+    page.wait_for_function("() => window.locus.editor.saves >= 2 && !window.locus.editor.busy", timeout=WAIT_MS)
+    walls = deployment_of(base_url, site_id)["floors"][0]["walls"]
+    assert len(walls) == 5 and math.dist(walls[-1]["to"], (4.0, 1.2)) < 0.05
+    page.screenshot(path=str(screenshot_dir / "editor-zone-drawn.png"))
+
+    page.get_by_test_id("mode-live").click()
+    walk(base_url, tag_id, (2.0, 1.5), (6.2, 1.5), site_id=site_id)
+    entered = page.locator(f'[data-testid="zone-event"][data-tag-id="{tag_id}"][data-event="enter"][data-zone-id="Z1"]')
+    expect(entered).to_have_count(1, timeout=WAIT_MS)
+    expect(entered).to_contain_text("Desk corner")
+    expect(page.locator('[data-testid="zone-count"][data-zone-id="Z1"]')).to_have_attribute("data-count", "1",
+                                                                                           timeout=WAIT_MS)
+    page.screenshot(path=str(screenshot_dir / "editor-zone-events.png"))
+    assert page_errors == []
+
+
+def test_a_floorplan_is_uploaded_and_scaled_by_two_points(
+    page: Page, page_errors: list[str], live_server, tmp_path: Path, screenshot_dir: Path
+) -> None:
+    base_url = live_server.base_url
+    site_id = "dash-plan"
+    put_deployment(base_url, site_id, site_document(site_id))
+    open_mode(page, base_url, site_id, "edit")
+    plan = tmp_path / "plan.png"
+    plan.write_bytes(png_floorplan(400, 150))
+    page.get_by_test_id("plan-file").set_input_files(str(plan))
+    expect(page.get_by_test_id("editor-message")).to_contain_text("Plan uploaded", timeout=WAIT_MS)
+    page.wait_for_function("() => window.locus.floorplan === 'loaded'", timeout=WAIT_MS)
+    floor = deployment_of(base_url, site_id)["floors"][0]
+    width_m, height_m = floor["floorplan"]["width_m"], floor["floorplan"]["height_m"]
+    assert height_m == pytest.approx(width_m * 150 / 400, rel=1e-3)  # the image's proportions
+    # Two points 2 m apart on the provisional plan are really 3 m apart: everything grows by 1.5.
+    expect(page.get_by_test_id("tool-scale")).to_have_attribute("aria-pressed", "true")
+    click_site(page, 1.0, 1.0)
+    click_site(page, 3.0, 1.0)
+    page.get_by_test_id("scale-distance").fill("3")
+    page.get_by_test_id("scale-apply").click()
+    expect(page.get_by_test_id("editor-message")).to_contain_text("Scale set", timeout=WAIT_MS)
+    scaled = deployment_of(base_url, site_id)["floors"][0]["floorplan"]
+    measured_m = page.evaluate("window.locus.lastScale")
+    assert scaled["width_m"] == pytest.approx(width_m * 3 / measured_m, rel=2e-3)
+    assert measured_m == pytest.approx(2.0, abs=0.05)
+    assert scaled["image"]
+    page.screenshot(path=str(screenshot_dir / "editor-plan-scaled.png"))
+    assert page_errors == []
+
+
+def test_a_read_key_cannot_edit(browser: Browser, live_server, deployed: str, screenshot_dir: Path) -> None:
+    errors: list[str] = []
+    context = browser.new_context(viewport={"width": 1440, "height": 900})
+    read_key = live_server.key("read")
+    signed_in(context, read_key)
+    page = context.new_page()
+    page.on("pageerror", lambda error: errors.append(str(error)))
+    before = deployment_of(deployed, SITE_ID)
+    open_mode(page, deployed, SITE_ID, "edit")
+    expect(page.get_by_test_id("role")).to_have_text("read only")
+    expect(page.get_by_test_id("editor-readonly")).to_be_visible()
+    expect(page.get_by_test_id("tool-anchor")).to_be_hidden()
+    expect(page.get_by_test_id("plan-file")).to_be_hidden()
+    # Clicking and dragging on the map changes nothing.
+    drag_site(page, (0.2, 0.2), (1.0, 1.0))
+    click_site(page, 7.8, 0.2)
+    expect(page.get_by_test_id("anchor-form")).to_have_count(0)
+    # And the server refuses the key's edits whatever the page does.
+    status = page.evaluate(
+        """async () => (await fetch('/api/v1/sites/dash-test/anchors/DA1', {method: 'PUT',
+              headers: {'Content-Type': 'application/json',
+                        Authorization: 'Bearer ' + sessionStorage.getItem('locus.key')},
+              body: JSON.stringify({id: 'DA1', index: 0, floor: 'g', x_m: 1, y_m: 1})})).status""")
+    assert status == 403
+    assert deployment_of(deployed, SITE_ID) == before
+    page.screenshot(path=str(screenshot_dir / "editor-read-only.png"))
+    assert errors == []
+    context.close()
+
+
+def test_keyboard_and_screen_reader_basics(page: Page, page_errors: list[str], deployed: str) -> None:
+    """Every control has a name, focus starts at a skip link and goes through the top bar in
+    reading order, and text colours keep WCAG AA contrast on the card background."""
+    open_dashboard(page, deployed)
+    unnamed = page.evaluate(
+        """() => [...document.querySelectorAll('button, input, select, [tabindex="0"]')]
+             .filter(e => e.offsetParent !== null)
+             .filter(e => !(e.getAttribute('aria-label') || e.labels?.length || e.textContent.trim()
+                            || e.getAttribute('title')))
+             .map(e => e.outerHTML.slice(0, 80))""")
+    assert unnamed == []
+    page.keyboard.press("Tab")
+    assert page.evaluate("document.activeElement.className") == "skip-link"
+    page.keyboard.press("Tab")
+    assert page.evaluate("document.activeElement.id") == "site-select"
+    page.keyboard.press("Tab")
+    assert page.evaluate("document.activeElement.dataset.mode") == "live"
+
+    ratios = page.evaluate(
+        """() => {
+          const css = getComputedStyle(document.documentElement);
+          const lum = hex => { const n = parseInt(hex.trim().slice(1), 16);
+            const c = [n >> 16 & 255, n >> 8 & 255, n & 255].map(v => { v /= 255;
+              return v <= 0.03928 ? v / 12.92 : ((v + 0.055) / 1.055) ** 2.4; });
+            return 0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2]; };
+          const ratio = (a, b) => { const [x, y] = [lum(a), lum(b)].sort((p, q) => q - p); return (x + 0.05) / (y + 0.05); };
+          const bg = css.getPropertyValue('--bg-card');
+          return Object.fromEntries(['--text', '--muted', '--accent', '--ok', '--warn', '--bad']
+            .map(v => [v, ratio(css.getPropertyValue(v), bg)]));
+        }""")
+    assert all(r >= 4.5 for r in ratios.values()), ratios
+    assert page_errors == []
+
+
+# ---------------------------------------------------------------- history replay
+
+def test_replay_shows_the_stored_track(page: Page, page_errors: list[str], live_server, screenshot_dir: Path) -> None:
+    base_url = live_server.base_url
+    site_id = "dash-replay"
+    tag_id = "replay-walker"
+    put_deployment(base_url, site_id, site_document(site_id))
+    walk(base_url, tag_id, (1.0, 1.0), (6.5, 2.0), site_id=site_id, speed_m_s=3.0)
+    stored = httpx.get(f"{base_url}/api/v1/positions", params={"tag_id": tag_id, "limit": 10000},
+                       headers=AUTH, timeout=10).json()["positions"]
+    assert len(stored) >= 10
+
+    open_mode(page, base_url, site_id, "replay")
+    page.locator(f'[data-testid="replay-tag"][value="{tag_id}"]').check()
+    page.get_by_role("button", name="Last 5 min").click()
+    page.get_by_test_id("replay-load").click()
+    expect(page.get_by_test_id("replay-status")).to_contain_text(f"{len(stored)} fixes", timeout=WAIT_MS)
+    assert page.evaluate("window.locus.replay.fixes") == len(stored)
+    expect(page.locator(f'[data-testid="replay-track"][data-tag-id="{tag_id}"]')).to_contain_text(str(len(stored)))
+
+    # At the start the tag stands where its first fix put it; at the end, where the last did.
+    shown = lambda: page.evaluate("window.locus.replay.shown")  # noqa: E731
+    page.wait_for_function("() => window.locus.replay.shown.length === 1")
+    first, last = stored[0], stored[-1]
+    assert math.dist((shown()[0]["x"], shown()[0]["y"]), (first["x_m"], first["y_m"])) < 0.01
+    page.get_by_test_id("replay-slider").fill("1000")
+    page.wait_for_function("() => window.locus.replay.t === window.locus.replay.t1")
+    page.wait_for_function("([x, y]) => { const s = window.locus.replay.shown[0];"
+                           " return s && Math.hypot(s.x - x, s.y - y) < 0.01; }", arg=[last["x_m"], last["y_m"]])
+    assert last["x_m"] == pytest.approx(6.5, abs=TOLERANCE_M)
+    page.screenshot(path=str(screenshot_dir / "replay-end.png"))
+
+    # Play from the start at 600x: the clock runs to the end by itself.
+    page.get_by_test_id("replay-slider").fill("0")
+    page.get_by_test_id("replay-speed").select_option("600")
+    page.get_by_test_id("replay-play").click()
+    page.wait_for_function("() => !window.locus.replay.playing && window.locus.replay.t === window.locus.replay.t1",
+                           timeout=WAIT_MS)
+    expect(page.get_by_test_id("replay-play")).to_have_text("Play")
+    assert page_errors == []

@@ -561,6 +561,11 @@ export function createEditor(ctx) {
       $("editor-readonly").hidden = !value;
       $("editor-body").hidden = value;
       if (value) { selection = null; draftAnchor = draftZone = draftWall = null; }
+      if (active) {
+        if (value) hint("Read only: your key may not edit this site.");
+        else setTool(tool);
+        rebuildForm();
+      }
       ctx.redraw();
     },
     enter() {

@@ -238,7 +238,7 @@ export function createEditor(ctx) {
       const ok = isNew
         ? await save("POST", "anchors", body, { okText: `Anchor ${body.id} added.` })
         : await save("PUT", `anchors/${enc(anchor.id)}`, body, { okText: `Anchor ${body.id} saved.` });
-      if (ok) { draftAnchor = null; select({ kind: "anchor", id: body.id }); }
+      if (ok) { draftAnchor = null; hint(HINTS[tool]); select({ kind: "anchor", id: body.id }); }
     });
     return form;
   }
@@ -270,7 +270,7 @@ export function createEditor(ctx) {
       const ok = isNew
         ? await save("POST", "zones", body, { okText: `Zone ${body.id} added.` })
         : await save("PUT", `zones/${enc(zone.id)}`, body, { okText: `Zone ${body.id} saved.` });
-      if (ok) { draftZone = null; select({ kind: "zone", id: body.id }); }
+      if (ok) { draftZone = null; hint(HINTS[tool]); select({ kind: "zone", id: body.id }); }
     });
     return form;
   }

@@ -497,6 +497,7 @@ export class FloorView {
    * their boxes go into `placer` so tag labels keep off them.
    */
   drawZoneLabels(ctx, occupancy, placer, dots = []) {
+    this.zoneLabelBoxes = [];
     ctx.textAlign = "center";
     ctx.textBaseline = "middle";
     ctx.lineJoin = "round";
@@ -533,7 +534,9 @@ export class FloorView {
         this.haloText(ctx, line, left + widest / 2, y, colour, 3);
       });
       const boxH = lines.length * lineH;
-      placer.addBox({ x: left - 2, y: py - boxH / 2 - 1, w: totalW + 4, h: boxH + 2 });
+      const box = { x: left - 2, y: py - boxH / 2 - 1, w: totalW + 4, h: boxH + 2 };
+      placer.addBox(box);
+      this.zoneLabelBoxes.push(box);
       if (count) {
         const x = left + widest + 6, y = py - 8;
         ctx.fillStyle = withAlpha(this.zoneColour(i), 0.85);
@@ -692,6 +695,7 @@ export class FloorView {
     for (const t of tags) placer.addBox({ x: this.sx(t.dispX) - 6, y: this.sy(t.dispY) - 6, w: 12, h: 12, tag: t.id });
     const dots = placer.boxes.length;
     let shown = 0;
+    this.tagLabelBoxes = [];
     for (const t of order) {
       const px = this.sx(t.dispX), py = this.sy(t.dispY);
       if (px < -60 || py < -20 || px > this.cssW + 10 || py > this.cssH + 20) continue;
@@ -711,6 +715,7 @@ export class FloorView {
       if (saved) placer.boxes.splice(own, 0, saved);
       if (!spot) continue;
       shown++;
+      this.tagLabelBoxes.push({ ...spot, id: t.id });
       ctx.globalAlpha = t.stale ? 0.45 : 1;
       this.haloText(ctx, t.id, spot.x + 1, spot.y + h / 2, "#e6edf3", 4);
     }

@@ -672,6 +672,19 @@ def test_editing_an_anchor_persists_after_reload(
     expect(message).to_contain_text("DA2 saved", timeout=WAIT_MS)
     stored = {a["id"]: a for a in deployment_of(base_url, site_id)["anchors"]}
     assert stored["DA2"]["x_m"] == 7.4 and stored["DA4"]["z_m"] == 2.2  # both edits kept
+
+    # A new anchor: click where it goes, choose its role, add it.
+    page.get_by_test_id("tool-anchor").click()
+    click_site(page, 4.0, 2.8)
+    expect(form.get_by_label("Id", exact=True)).to_have_value("A1")
+    expect(form.get_by_label("Index")).to_have_value("4")
+    form.get_by_label("Role").select_option("secondary")
+    form.get_by_test_id("item-save").click()
+    expect(message).to_contain_text("Anchor A1 added", timeout=WAIT_MS)
+    added = {a["id"]: a for a in deployment_of(base_url, site_id)["anchors"]}["A1"]
+    assert (added["index"], added["role"], added["floor"]) == (4, "secondary", "g")
+    assert math.dist((added["x_m"], added["y_m"]), (4.0, 2.8)) < 0.05
+    page.screenshot(path=str(screenshot_dir / "editor-anchor-added.png"))
     assert page_errors == []
 
 
@@ -699,11 +712,16 @@ def test_a_drawn_zone_produces_zone_events(
     assert zones["Z1"]["name"] == "Desk corner" and zones["Z1"]["los_set"] == ["DA2", "DA3"]
     for got, want in zip(zones["Z1"]["polygon"], corners):
         assert math.dist(got, want) < 0.05
+    # The new zone is selected: dragging a corner reshapes it.
+    drag_site(page, (7.5, 2.5), (7.8, 2.8))
+    expect(page.get_by_test_id("editor-message")).to_contain_text("Zone Z1 reshaped", timeout=WAIT_MS)
+    polygon = {z["id"]: z for z in deployment_of(base_url, site_id)["zones"]}["Z1"]["polygon"]
+    assert math.dist(polygon[2], (7.8, 2.8)) < 0.05 and math.dist(polygon[0], corners[0]) < 0.05
     # A wall drawn with two clicks is stored on the floor.
     page.get_by_test_id("tool-wall").click()
     click_site(page, 4.0, 0.0)
     click_site(page, 4.0, 1.2)
-    page.wait_for_function("() => window.locus.editor.saves >= 2 && !window.locus.editor.busy", timeout=WAIT_MS)
+    page.wait_for_function("() => window.locus.editor.saves >= 3 && !window.locus.editor.busy", timeout=WAIT_MS)
     walls = deployment_of(base_url, site_id)["floors"][0]["walls"]
     assert len(walls) == 5 and math.dist(walls[-1]["to"], (4.0, 1.2)) < 0.05
     page.screenshot(path=str(screenshot_dir / "editor-zone-drawn.png"))
@@ -853,4 +871,70 @@ def test_replay_shows_the_stored_track(page: Page, page_errors: list[str], live_
     page.wait_for_function("() => !window.locus.replay.playing && window.locus.replay.t === window.locus.replay.t1",
                            timeout=WAIT_MS)
     expect(page.get_by_test_id("replay-play")).to_have_text("Play")
+    assert page_errors == []
+
+
+# ---------------------------------------------------------------- the map's drawing, in the page
+
+# Draws on a FloorView of its own (600 x 400 CSS px) and answers what the test asks of it.
+RENDER_HARNESS = """async ([tags, zones, probes]) => {
+  const { FloorView } = await import('/static/render.js');
+  const box = document.createElement('div');
+  Object.assign(box.style, {position: 'fixed', left: '0', top: '0', width: '600px', height: '400px', zIndex: 99});
+  const canvas = document.createElement('canvas');
+  box.append(canvas);
+  document.body.append(box);
+  const view = new FloorView(canvas);
+  view.resize();
+  view.setFloor({floor: {id: 'f', walls: []}, anchors: [], zones});
+  view.draw(tags, {occupancy: new Map()});
+  const ctx = canvas.getContext('2d');
+  const pixel = ([x, y]) => [...ctx.getImageData(Math.round(view.sx(x) * view.dpr), Math.round(view.sy(y) * view.dpr), 1, 1).data];
+  const out = {pixels: probes.map(pixel), tagLabels: view.tagLabelBoxes, zoneLabels: view.zoneLabelBoxes};
+  box.remove();
+  return out;
+}"""
+ROOM = [{"id": "R", "floor": "f", "name": "Open plan office", "polygon": [[0, 0], [10, 0], [10, 10], [0, 10]]}]
+
+
+def drawn_tag(tag_id: str, x_m: float, y_m: float, trail=(), method: str = "uwb") -> dict:
+    return {"id": tag_id, "fix": {"method": method, "accuracy_m": 0.0}, "trail": [list(p) for p in trail],
+            "dispX": x_m, "dispY": y_m, "stale": False}
+
+
+def overlapping(a: dict, b: dict) -> bool:
+    return a["x"] < b["x"] + b["w"] and b["x"] < a["x"] + a["w"] and a["y"] < b["y"] + b["h"] and b["y"] < a["y"] + a["h"]
+
+
+def test_trail_segments_take_the_colour_of_their_own_fix_method(page: Page, page_errors: list[str], deployed: str) -> None:
+    """A trail that went uwb then wifi is drawn blue (uwb) where it was uwb and green (wifi)
+    where it was wifi, not recoloured whole by the latest method."""
+    open_dashboard(page, deployed)
+    trail = [(1.0 + k, 5.0, "uwb" if k <= 4 else "wifi") for k in range(9)]  # x 1..9, wifi from x 6 on
+    tag = drawn_tag("t", 9.0, 5.0, trail, method="wifi")
+    probes = [[2.5, 5.0], [7.5, 5.0], [5.0, 8.0]]
+    uwb_px, wifi_px, background = page.evaluate(RENDER_HARNESS, [[tag], ROOM, probes])["pixels"]
+    # uwb is #4cc2ff (blue over green), wifi #3ddc97 (green over blue).
+    assert uwb_px[2] - background[2] > 15 and uwb_px[2] > uwb_px[1], (uwb_px, background)
+    assert wifi_px[1] - background[1] > 15 and wifi_px[1] > wifi_px[2], (wifi_px, background)
+    assert page_errors == []
+
+
+def test_labels_keep_clear_of_each_other_and_of_zone_names(page: Page, page_errors: list[str], deployed: str) -> None:
+    open_dashboard(page, deployed)
+    # A few tags, one on the zone's name: every one is labelled, none on another or on the name.
+    few = [drawn_tag(f"walker-{k}", x, y) for k, (x, y) in enumerate([(5.0, 5.0), (5.3, 5.2), (2, 2), (8, 8), (5.1, 4.7)])]
+    drawn = page.evaluate(RENDER_HARNESS, [few, ROOM, []])
+    labels, names = drawn["tagLabels"], drawn["zoneLabels"]
+    assert sorted(b["id"] for b in labels) == sorted(t["id"] for t in few)
+    assert len(names) == 1
+    for i, a in enumerate(labels):
+        assert not any(overlapping(a, b) for b in labels[i + 1:]), a
+        assert not overlapping(a, names[0]), a
+    # A crowd: labels where they fit, never on top of each other.
+    crowd = [drawn_tag(f"crowd-{k:02d}", 3.0 + 0.25 * (k % 8), 3.0 + 0.25 * (k // 8)) for k in range(40)]
+    labels = page.evaluate(RENDER_HARNESS, [crowd, ROOM, []])["tagLabels"]
+    assert 5 <= len(labels) < 40
+    for i, a in enumerate(labels):
+        assert not any(overlapping(a, b) for b in labels[i + 1:]), a
     assert page_errors == []

@@ -89,29 +89,80 @@ function segmentHitsRect(x1, y1, x2, y2, r) {
  * Greedy label placement: each label takes the first of its candidate boxes that overlaps
  * nothing placed so far (and no obstacle segment), else the one with the least overlap,
  * or is dropped when `optional` and nothing is free. Boxes are CSS pixels {x, y, w, h}.
+ * Everything placed is filed in a grid of `cellPx` cells, so a query looks at its neighbours
+ * only and a frame with hundreds of labels stays cheap.
  */
 export class LabelPlacer {
   /** `width`, `height`: the canvas, CSS pixels; a box reaching past its edge costs as much as
-   * covering a wall, so labels at the edge turn inwards. */
-  constructor(width = Infinity, height = Infinity) { this.boxes = []; this.segments = []; this.width = width; this.height = height; }
-  addBox(box) { this.boxes.push(box); }
-  addSegment(x1, y1, x2, y2) { this.segments.push([x1, y1, x2, y2]); }
-  cost(q) {
+   * two walls, so labels at the edge turn inwards. */
+  constructor(width = Infinity, height = Infinity, cellPx = 48) {
+    this.boxes = [];
+    this.width = width;
+    this.height = height;
+    this.cell = cellPx;
+    this.grid = new Map();
+    this.stamp = 0;
+  }
+
+  *cells(x0, y0, x1, y1) {
+    const c = this.cell;
+    for (let gx = Math.floor(x0 / c); gx <= Math.floor(x1 / c); gx++) {
+      for (let gy = Math.floor(y0 / c); gy <= Math.floor(y1 / c); gy++) yield gx * 100003 + gy;
+    }
+  }
+
+  file(item, x0, y0, x1, y1) {
+    item.seen = 0;
+    for (const key of this.cells(x0, y0, x1, y1)) {
+      let list = this.grid.get(key);
+      if (!list) { list = []; this.grid.set(key, list); }
+      list.push(item);
+    }
+  }
+
+  addBox(box) {
+    this.boxes.push(box);
+    this.file({ box }, box.x, box.y, box.x + box.w, box.y + box.h);
+  }
+
+  addSegment(x1, y1, x2, y2) {
+    // Off-canvas parts of a long wall need no cells.
+    const clamp = (v, hi) => Math.max(-100, Math.min(hi + 100, v));
+    const w = Number.isFinite(this.width) ? this.width : 1e4, h = Number.isFinite(this.height) ? this.height : 1e4;
+    this.file({ seg: [x1, y1, x2, y2] }, clamp(Math.min(x1, x2), w), clamp(Math.min(y1, y2), h),
+      clamp(Math.max(x1, x2), w), clamp(Math.max(y1, y2), h));
+  }
+
+  /** What covering box `q` would cost; `ignore` (a box) does not count. */
+  cost(q, ignore = null) {
+    const stamp = ++this.stamp, c0 = this.cell;
     let c = 0;
-    for (const p of this.boxes) if (overlap(q, p)) c += 10;
-    for (const s of this.segments) if (segmentHitsRect(s[0], s[1], s[2], s[3], q)) c += 1;
+    const gx1 = Math.floor((q.x + q.w) / c0), gy0 = Math.floor(q.y / c0), gy1 = Math.floor((q.y + q.h) / c0);
+    for (let gx = Math.floor(q.x / c0); gx <= gx1; gx++) {
+      for (let gy = gy0; gy <= gy1; gy++) {
+        const list = this.grid.get(gx * 100003 + gy);
+        if (!list) continue;
+        for (const item of list) {
+          if (item.seen === stamp) continue;
+          item.seen = stamp;
+          if (item.box) { if (item.box !== ignore && overlap(q, item.box)) c += 10; }
+          else if (segmentHitsRect(item.seg[0], item.seg[1], item.seg[2], item.seg[3], q)) c += 1;
+        }
+      }
+    }
     if (q.x < 0 || q.y < 0 || q.x + q.w > this.width || q.y + q.h > this.height) c += 2;
     return c;
   }
-  place(candidates, { optional = false } = {}) {
+
+  place(candidates, { optional = false, ignore = null } = {}) {
     let best = null, bestCost = Infinity;
     for (const q of candidates) {
-      const c = this.cost(q);
+      const c = this.cost(q, ignore);
       if (c === 0) { best = q; bestCost = 0; break; }
       if (c < bestCost) { best = q; bestCost = c; }
     }
     if (optional && bestCost >= 10) return null;
-    if (best) this.boxes.push(best);
+    if (best) this.addBox(best);
     return best;
   }
 }
@@ -659,15 +710,17 @@ export class FloorView {
     for (const t of tags) {
       const trail = t.trail, n = trail.length;
       if (n < 2) continue;
-      let lastKey = null, path = null;
+      let lastMethod, lastBucket = -1, path = null;
       for (let i = 1; i < n; i++) {
         const bucket = Math.floor(((i - 1) * TRAIL_BUCKETS) / (n - 1));
-        const key = `${methodColor(trail[i][2])}|${bucket}|${t.stale ? 1 : 0}`;
-        if (key !== lastKey) {
+        const method = trail[i][2];
+        if (method !== lastMethod || bucket !== lastBucket) {
+          const key = `${methodColor(method)}|${bucket}|${t.stale ? 1 : 0}`;
           path = paths.get(key);
           if (!path) { path = new Path2D(); paths.set(key, path); }
           path.moveTo(this.sx(trail[i - 1][0]), this.sy(trail[i - 1][1]));
-          lastKey = key;
+          lastMethod = method;
+          lastBucket = bucket;
         }
         path.lineTo(this.sx(trail[i][0]), this.sy(trail[i][1]));
       }
@@ -692,8 +745,12 @@ export class FloorView {
     const h = 15;
     const order = selected ? [selected, ...tags.filter((t) => t !== selected)] : tags;
     // Dots are obstacles for every label but their own.
-    for (const t of tags) placer.addBox({ x: this.sx(t.dispX) - 6, y: this.sy(t.dispY) - 6, w: 12, h: 12, tag: t.id });
-    const dots = placer.boxes.length;
+    const dotOf = new Map();
+    for (const t of tags) {
+      const box = { x: this.sx(t.dispX) - 6, y: this.sy(t.dispY) - 6, w: 12, h: 12 };
+      dotOf.set(t, box);
+      placer.addBox(box);
+    }
     let shown = 0;
     this.tagLabelBoxes = [];
     for (const t of order) {
@@ -707,12 +764,10 @@ export class FloorView {
         { x: px - w / 2, y: py - 10 - h, w, h }, { x: px - w / 2, y: py + 10, w, h },
         { x: px + 9, y: py - 26 - h / 2, w, h }, { x: px + 9, y: py + 26 - h / 2, w, h },
       ];
-      // Its own dot is no obstacle.
-      const own = placer.boxes.findIndex((b, i) => i < dots && b.tag === t.id);
-      const saved = own >= 0 ? placer.boxes.splice(own, 1)[0] : null;
       // A few tags always get their labels (in the least crowded spot); a crowd only where free.
-      const spot = placer.place(spots, { optional: t !== selected && tags.length > FEW_TAGS });
-      if (saved) placer.boxes.splice(own, 0, saved);
+      const crowd = t !== selected && tags.length > FEW_TAGS;
+      // In a crowd the four nearest spots will do: the labels that fit nowhere near are left out.
+      const spot = placer.place(crowd ? spots.slice(0, 4) : spots, { optional: crowd, ignore: dotOf.get(t) });
       if (!spot) continue;
       shown++;
       this.tagLabelBoxes.push({ ...spot, id: t.id });

@@ -518,6 +518,7 @@ def test_no_horizontal_overflow_at_phone_tablet_and_desktop_widths(
     assert no_horizontal_overflow(page) <= 0
     assert clipped(page, ".status-text") == []
     assert clipped(page, ".tag-name") == []
+    assert clipped(page, ".tag-table td.num") == []  # accuracy and age read whole
     expect(page.locator(".method-pill").first).to_be_visible()
     expect(page.locator(".method-pill").first).to_have_text("uwb")
     # Tag labels never sit on zone names or on each other: both are drawn here.

@@ -4,7 +4,7 @@
 // version is refused (412) and explained instead of overwriting someone else's.
 
 import { apiFetch, enc } from "/static/api.js";
-import { polygonCentroid, segmentDistance } from "/static/render.js";
+import { LabelPlacer, polygonCentroid, segmentDistance } from "/static/render.js";
 
 const $ = (id) => document.getElementById(id);
 const HIT_ANCHOR_PX = 11;
@@ -49,12 +49,14 @@ export function createEditor(ctx) {
   let hover = null;       // site point under the pointer
   let dragging = null;    // {kind, id, vertex?, moved}
   let busy = false;
+  let proposal = null;    // the server's calibration proposal, shown over the plan
   // The testing hook.
   window.locus.editor = {
     get tool() { return tool; },
     get selection() { return selection && { ...selection }; },
     get busy() { return busy; },
     get readOnly() { return readOnly; },
+    get proposal() { return proposal; },
     saves: 0,
   };
 
@@ -460,10 +462,164 @@ export function createEditor(ctx) {
   }
   $("plan-file").addEventListener("change", () => upload($("plan-file").files[0]));
 
+
+  // ------------------------------------------------------------ anchor self-calibration
+
+  async function openCalibration() {
+    const box = $("calib-pins");
+    const anchors = [...anchorsHere()].sort((a, b) => a.index - b.index);
+    const ticked = new Set([...box.querySelectorAll("input:checked")].map((i) => i.value));
+    const defaults = ticked.size ? ticked : new Set(anchors.filter((a) => a.role !== "secondary").slice(0, 3).map((a) => a.id));
+    box.replaceChildren(...anchors.map((a) => el("label", { class: "check" },
+      el("input", { type: "checkbox", value: a.id, checked: defaults.has(a.id), "data-testid": "calib-pin" }),
+      el("span", {}, a.id))));
+    try {
+      const summary = await (await apiFetch(`/api/v1/sites/${enc(ctx.siteId)}/anchor-ranges`)).json();
+      $("calib-ranges").textContent = summary.samples
+        ? `${summary.samples} anchor-to-anchor range samples over ${summary.pairs.length} pairs.`
+        : "No anchor-to-anchor ranges yet: gateways post them to POST /api/v1/sites/{site}/anchor-ranges.";
+    } catch (error) {
+      $("calib-ranges").textContent = `Could not read the anchor ranges: ${error.message}`;
+    }
+  }
+  $("calib").addEventListener("toggle", () => { if ($("calib").open) openCalibration(); });
+
+  const cm = (m) => (m == null ? "—" : m < 1 ? `${Math.round(m * 100)} cm` : `${round2(m)} m`);
+
+  async function runCalibration() {
+    const pinned = [...$("calib-pins").querySelectorAll("input:checked")].map((i) => i.value);
+    const out = $("calib-result");
+    if (pinned.length < 3) {
+      out.replaceChildren(el("p", { class: "field-error" }, "Pin at least three anchors whose positions you trust."));
+      return;
+    }
+    out.replaceChildren(el("p", { class: "muted" }, "Solving…"));
+    try {
+      proposal = await (await apiFetch(`/api/v1/sites/${enc(ctx.siteId)}/anchors/calibrate`,
+        { method: "POST", json: { pinned } })).json();
+    } catch (error) {
+      proposal = null;
+      out.replaceChildren(el("p", { class: "field-error" }, `No proposal: ${error.message}`));
+      ctx.redraw();
+      return;
+    }
+    showProposal();
+  }
+  $("calib-run").onclick = runCalibration;
+
+  function showProposal() {
+    const out = $("calib-result");
+    if (!proposal) { out.replaceChildren(); ctx.redraw(); return; }
+    const placed = proposal.anchors.filter((a) => a.status === "placed");
+    const rows = placed.map((a) => el("tr", { "data-testid": "calib-anchor", dataset: { anchorId: a.id } },
+      el("td", {}, el("label", { class: "check" }, el("input", { type: "checkbox", value: a.id, checked: true,
+        "aria-label": `Accept ${a.id}` }), el("span", {}, a.id))),
+      el("td", { class: "num" }, cm(a.moved_m)),
+      el("td", { class: "num" }, `± ${cm(a.sigma_xy_m)}`),
+      el("td", { class: "num" }, String(a.links_used))));
+    const table = el("table", { class: "calib-table" },
+      el("thead", {}, el("tr", {}, el("th", {}, "Anchor"), el("th", { class: "num" }, "Moves"),
+        el("th", { class: "num", title: "1-sigma horizontal" }, "± (1σ)"), el("th", { class: "num" }, "Links"))),
+      el("tbody", {}, ...rows));
+    const accept = el("button", { type: "button", class: "primary", "data-testid": "calib-apply" }, "Apply ticked");
+    const reject = el("button", { type: "button", "data-testid": "calib-reject" }, "Reject");
+    accept.onclick = applyProposal;
+    reject.onclick = () => { proposal = null; showProposal(); message("info", "Proposal rejected: nothing changed."); };
+    out.replaceChildren(
+      el("p", {}, `Fit RMSE ${cm(proposal.rmse_m)} over ${proposal.links_used} links (${proposal.samples_used} samples). ` +
+        "Proposed positions are drawn on the plan, each with its 1σ circle."),
+      placed.length ? table : el("p", { class: "muted" }, "No anchor could be placed from these ranges."),
+      ...(proposal.anchors_unplaced.length ? [el("p", { class: "muted small" }, "Not placed: "),
+        el("ul", {}, ...proposal.anchors_unplaced.map((u) => el("li", {}, `${u.id}: ${u.reason}`)))] : []),
+      ...(proposal.links_rejected.length ? [el("p", { class: "muted small" }, "Links left out: "),
+        el("ul", {}, ...proposal.links_rejected.map((l) => el("li", {},
+          `${l.from}–${l.to}: ${l.reason.replace("_", " ")}${l.residual_m != null ? ` (${cm(Math.abs(l.residual_m))} off)` : ""}`)))] : []),
+      el("div", { class: "form-buttons" }, ...(placed.length ? [accept] : []), reject),
+    );
+    ctx.redraw();
+  }
+
+  async function applyProposal() {
+    const ticked = new Set([...$("calib-result").querySelectorAll("tbody input:checked")].map((i) => i.value));
+    const anchors = proposal.anchors.filter((a) => a.status === "placed" && ticked.has(a.id));
+    if (!anchors.length) { message("error", "Tick at least one anchor to move, or Reject."); return; }
+    busy = true;
+    try {
+      await apiFetch(`/api/v1/sites/${enc(ctx.siteId)}/anchors/calibrate/apply`,
+        { method: "POST", json: { ...proposal, anchors } });
+    } catch (error) {
+      busy = false;
+      if (error.status === 409) {
+        message("conflict", [el("strong", {}, "The anchors changed since this proposal was computed."),
+          el("p", {}, "Nothing was applied. Propose again to calibrate the anchors as they are now.")]);
+      } else showError(error);
+      return;
+    }
+    window.locus.editor.saves++;
+    proposal = null;
+    showProposal();
+    await ctx.reloadDeployment();
+    busy = false;
+    message("ok", `Calibration applied: ${anchors.map((a) => a.id).join(", ")} moved.`);
+  }
+
+  function drawProposal(c, v) {
+    if (!proposal || proposal.floor !== ctx.floorId) return;
+    const current = new Map(v.anchors.map((a) => [a.id, a]));
+    c.save();
+    c.font = "600 11px system-ui, sans-serif";
+    c.textBaseline = "top";
+    c.textAlign = "left";
+    // Labels keep off each other, the anchors' own ids and the canvas edge.
+    const placer = new LabelPlacer(v.cssW, v.cssH);
+    for (const box of v.staticLabels) placer.addBox(box);
+    for (const a of proposal.anchors) placer.addBox({ x: v.sx(a.x_m) - 6, y: v.sy(a.y_m) - 6, w: 12, h: 12 });
+    const labels = [];
+    for (const a of proposal.anchors) {
+      if (a.status !== "placed") continue;
+      const px = v.sx(a.x_m), py = v.sy(a.y_m);
+      const was = current.get(a.id);
+      if (was) {
+        c.beginPath();
+        c.moveTo(v.sx(was.x_m), v.sy(was.y_m));
+        c.lineTo(px, py);
+        c.strokeStyle = "rgba(245, 185, 66, 0.9)";
+        c.lineWidth = 1.5;
+        c.setLineDash([3, 3]);
+        c.stroke();
+        c.setLineDash([]);
+      }
+      c.beginPath();
+      c.arc(px, py, Math.max(4, a.sigma_xy_m * v.scale), 0, Math.PI * 2);
+      c.fillStyle = "rgba(245, 185, 66, 0.12)";
+      c.fill();
+      c.strokeStyle = "rgba(245, 185, 66, 0.8)";
+      c.lineWidth = 1;
+      c.stroke();
+      c.beginPath();
+      c.moveTo(px, py - 6); c.lineTo(px + 6, py); c.lineTo(px, py + 6); c.lineTo(px - 6, py); c.closePath();
+      c.fillStyle = "#f5b942";
+      c.fill();
+      const text = `${a.id} ±${cm(a.sigma_xy_m)}`;
+      const w = c.measureText(text).width + 2, h = 13;
+      const spot = placer.place([
+        { x: px + 8, y: py - 8 - h, w, h }, { x: px - 8 - w, y: py - 8 - h, w, h },
+        { x: px + 8, y: py + 8, w, h }, { x: px - 8 - w, y: py + 8, w, h },
+        { x: px + 9, y: py - h / 2, w, h }, { x: px - 9 - w, y: py - h / 2, w, h },
+        { x: px - w / 2, y: py - 10 - h, w, h }, { x: px - w / 2, y: py + 10, w, h },
+      ], { optional: true });
+      if (spot) labels.push([text, spot]);
+    }
+    // Drawn last, above every circle and line.
+    for (const [text, spot] of labels) v.haloText(c, text, spot.x + 1, spot.y + 1, "#f5b942", 3);
+    c.restore();
+  }
+
   // ------------------------------------------------------------ overlay
 
   function overlay(c, v) {
     if (!active) return;
+    drawProposal(c, v);
     c.save();
     const dot = (x, y, r, fill, stroke = "#0d1117") => {
       c.beginPath();
@@ -585,6 +741,9 @@ export function createEditor(ctx) {
       resetPreview();
     },
     siteChanged() {
+      proposal = null;
+      showProposal();
+      $("calib").open = false;
       selection = null;
       draftAnchor = draftZone = draftWall = null;
       message();

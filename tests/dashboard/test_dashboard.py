@@ -939,3 +939,44 @@ def test_labels_keep_clear_of_each_other_and_of_zone_names(page: Page, page_erro
     for i, a in enumerate(labels):
         assert not any(overlapping(a, b) for b in labels[i + 1:]), a
     assert page_errors == []
+
+
+def test_an_anchor_calibration_proposal_is_shown_then_applied(
+    page: Page, page_errors: list[str], live_server, screenshot_dir: Path
+) -> None:
+    """The editor asks for a proposal from the stored anchor-to-anchor ranges, draws it over the
+    plan with each anchor's 1-sigma, and applies the ticked anchors only."""
+    from tests.calibration.factories import PINS, flat_site, positions, range_lines, rough
+
+    base_url = live_server.base_url
+    site_id = "dash-calib"
+    truth = flat_site(site_id)
+    typed = rough(truth)
+    put_deployment(base_url, site_id, typed)
+    ranges = httpx.post(f"{base_url}/api/v1/sites/{site_id}/anchor-ranges", json={"ranges": range_lines(truth)},
+                        headers=AUTH, timeout=30)
+    assert ranges.status_code == 202, ranges.text
+
+    open_mode(page, base_url, site_id, "edit")
+    page.get_by_test_id("calibration").locator("summary").click()
+    expect(page.get_by_test_id("calib-ranges")).to_contain_text("range samples", timeout=WAIT_MS)
+    for box in page.get_by_test_id("calib-pin").all():
+        box.set_checked(box.get_attribute("value") in PINS)
+    page.get_by_test_id("calib-run").click()
+    rows = page.get_by_test_id("calib-anchor")
+    expect(rows.first).to_be_visible(timeout=30_000)
+    proposal = page.evaluate("window.locus.editor.proposal")
+    placed = [a["id"] for a in proposal["anchors"] if a["status"] == "placed"]
+    assert rows.count() == len(placed) and len(placed) >= 3 and not set(placed) & set(PINS)
+    page.screenshot(path=str(screenshot_dir / "editor-calibration.png"))
+
+    left_out = placed[0]
+    page.locator(f'[data-testid="calib-anchor"][data-anchor-id="{left_out}"] input').uncheck()
+    page.get_by_test_id("calib-apply").click()
+    expect(page.get_by_test_id("editor-message")).to_contain_text("Calibration applied", timeout=WAIT_MS)
+    after, before, true = positions(deployment_of(base_url, site_id)), positions(typed), positions(truth)
+    assert after[left_out] == before[left_out]
+    for anchor_id in placed[1:]:
+        assert math.dist(after[anchor_id], true[anchor_id]) < min(0.1, math.dist(before[anchor_id], true[anchor_id]))
+    expect(rows).to_have_count(0)  # the proposal is gone once applied
+    assert page_errors == []

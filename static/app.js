@@ -889,6 +889,8 @@ function localPoint(event) {
   return [event.clientX - rect.left, event.clientY - rect.top];
 }
 
+canvas.addEventListener("focus", () => { dirty = true; });
+canvas.addEventListener("blur", () => { dirty = true; });
 canvas.addEventListener("pointerdown", (event) => {
   const [px, py] = localPoint(event);
   pointers.set(event.pointerId, { x: px, y: py });
@@ -954,6 +956,12 @@ canvas.addEventListener("wheel", (event) => {
   view.zoomAt(px, py, Math.exp(-event.deltaY * (event.deltaMode === 1 ? 0.05 : 0.0015)));
 }, { passive: false });
 canvas.addEventListener("keydown", (event) => {
+  // Keyboard drawing: the arrows bring the spot to the middle (the crosshair), Space places there.
+  if (event.key === " " && locus.mode === "edit" && editor.placesPoints()) {
+    event.preventDefault();
+    editor.click(view.midX, view.midY);
+    return;
+  }
   const step = 60;
   const moves = { ArrowLeft: [step, 0], ArrowRight: [-step, 0], ArrowUp: [0, step], ArrowDown: [0, -step] };
   if (event.key === "+" || event.key === "=") view.zoomAt(view.midX, view.midY, 1.4);

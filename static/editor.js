@@ -12,9 +12,10 @@ const HIT_VERTEX_PX = 9;
 const HIT_WALL_PX = 7;
 const ID_PATTERN = /^[A-Za-z0-9][A-Za-z0-9._:-]{0,63}$/;
 
+// With the keyboard: arrows pan the map under its middle, Space places a point there.
 const HINTS = {
   select: "Click an anchor, zone or wall to edit it; drag anchors and zone corners to move them.",
-  anchor: "Click where the new anchor is mounted.",
+  anchor: "Click where the new anchor is mounted (or, on the focused map, Space at the crosshair).",
   zone: "Click the zone's corners; click the first corner, double-click or press Enter to close it. Esc cancels.",
   wall: "Click where the wall starts, then where it ends. Esc cancels.",
   scale: "Click two points on the plan a known distance apart, then type that distance.",
@@ -620,6 +621,17 @@ export function createEditor(ctx) {
   function overlay(c, v) {
     if (!active) return;
     drawProposal(c, v);
+    if (!readOnly && tool !== "select" && document.activeElement === v.canvas) {
+      // Where Space places the next point.
+      c.save();
+      c.strokeStyle = "rgba(230, 237, 243, 0.8)";
+      c.lineWidth = 1;
+      c.beginPath();
+      c.moveTo(v.midX - 10, v.midY); c.lineTo(v.midX + 10, v.midY);
+      c.moveTo(v.midX, v.midY - 10); c.lineTo(v.midX, v.midY + 10);
+      c.stroke();
+      c.restore();
+    }
     c.save();
     const dot = (x, y, r, fill, stroke = "#0d1117") => {
       c.beginPath();
@@ -887,6 +899,10 @@ export function createEditor(ctx) {
         return true;
       }
       return active;
+    },
+    /** True while a tool places points (Space on the focused map places one at its middle). */
+    placesPoints() {
+      return active && !readOnly && tool !== "select";
     },
     keyEnter() {
       if (tool === "zone" && draftZone && !draftZone.closed) { finishZone(); return true; }

@@ -830,6 +830,21 @@ def test_keyboard_and_screen_reader_basics(page: Page, page_errors: list[str], d
             .map(v => [v, ratio(css.getPropertyValue(v), bg)]));
         }""")
     assert all(r >= 4.5 for r in ratios.values()), ratios
+
+    # The editor draws without a mouse too: arrows pan, Space places at the map's middle.
+    page.get_by_test_id("mode-edit").click()
+    page.get_by_test_id("tool-anchor").click()
+    canvas = page.locator("#floor-canvas")
+    canvas.focus()
+    page.keyboard.press("ArrowLeft")
+    page.keyboard.press("Space")
+    form = page.get_by_test_id("anchor-form")
+    expect(form).to_be_visible()
+    view = page.evaluate("window.locus.view")
+    assert float(form.get_by_label("x, m").input_value()) == pytest.approx(view["centerX"], abs=0.02)
+    assert float(form.get_by_label("y, m").input_value()) == pytest.approx(view["centerY"], abs=0.02)
+    page.keyboard.press("Escape")
+    expect(form).to_have_count(0)
     assert page_errors == []
 
 

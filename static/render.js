@@ -466,6 +466,7 @@ export class FloorView {
     ctx.textAlign = "left";
     ctx.textBaseline = "top";
     const h = 12, gap = 3;
+    this.anchorLabelBoxes = [];
     const placer = new LabelPlacer(this.cssW, this.cssH);
     for (const a of this.anchors) placer.addBox({ x: this.sx(a.x_m) - r, y: this.sy(a.y_m) - r, w: 2 * r, h: 2 * r });
     for (const seg of this.wallSegments) placer.addSegment(...seg);
@@ -484,6 +485,7 @@ export class FloorView {
       for (const so of [south, !south]) spots.push({ x: px - w / 2, y: so ? py + r + 2 : py - r - 2 - h, w, h });
       const spot = placer.place(spots);
       this.staticLabels.push(spot);
+      this.anchorLabelBoxes.push({ ...spot, id: a.id });
       this.haloText(ctx, a.id, spot.x, spot.y, "#b4c0cf", 3);
     }
   }

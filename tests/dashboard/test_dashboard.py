@@ -995,3 +995,44 @@ def test_an_anchor_calibration_proposal_is_shown_then_applied(
         assert math.dist(after[anchor_id], true[anchor_id]) < min(0.1, math.dist(before[anchor_id], true[anchor_id]))
     expect(rows).to_have_count(0)  # the proposal is gone once applied
     assert page_errors == []
+
+
+ANCHOR_HARNESS = """async ([anchors, walls]) => {
+  const { FloorView } = await import('/static/render.js');
+  const box = document.createElement('div');
+  Object.assign(box.style, {position: 'fixed', left: '0', top: '0', width: '600px', height: '400px', zIndex: 99});
+  const canvas = document.createElement('canvas');
+  box.append(canvas);
+  document.body.append(box);
+  const view = new FloorView(canvas);
+  view.resize();
+  view.setFloor({floor: {id: 'f', walls}, anchors, zones: []});
+  view.draw([], {});
+  const out = {labels: view.anchorLabelBoxes,
+               walls: walls.map(w => [view.sx(w.from[0]), view.sy(w.from[1]), view.sx(w.to[0]), view.sy(w.to[1])])};
+  box.remove();
+  return out;
+}"""
+
+
+def test_anchor_labels_keep_off_walls_and_each_other(page: Page, page_errors: list[str], deployed: str) -> None:
+    """Anchors a hand apart in a room's corners, on its walls: each id finds a spot of its own
+    that crosses no wall."""
+    open_dashboard(page, deployed)
+    walls = [{"from": [0, 0], "to": [10, 0]}, {"from": [10, 0], "to": [10, 6]}, {"from": [10, 6], "to": [0, 6]},
+             {"from": [0, 6], "to": [0, 0]}, {"from": [5, 0], "to": [5, 6]}]
+    spots = [(0.05, 0.05), (0.35, 0.05), (0.05, 0.35), (4.75, 3.0), (5.25, 3.0), (4.75, 3.35), (9.95, 5.95), (9.6, 5.95)]
+    anchors = [{"id": f"A{k}", "index": k, "floor": "f", "x_m": x, "y_m": y, "z_m": 2.0} for k, (x, y) in enumerate(spots)]
+    drawn = page.evaluate(ANCHOR_HARNESS, [anchors, walls])
+    labels = drawn["labels"]
+    assert sorted(b["id"] for b in labels) == sorted(a["id"] for a in anchors)
+    for i, a in enumerate(labels):
+        assert not any(overlapping(a, b) for b in labels[i + 1:]), (a, labels)
+        for x1, y1, x2, y2 in drawn["walls"]:
+            # Walls here are axis-aligned: a label crosses one when its box straddles the line.
+            if x1 == x2:
+                crosses = a["x"] < x1 < a["x"] + a["w"] and min(y1, y2) < a["y"] + a["h"] and a["y"] < max(y1, y2)
+            else:
+                crosses = a["y"] < y1 < a["y"] + a["h"] and min(x1, x2) < a["x"] + a["w"] and a["x"] < max(x1, x2)
+            assert not crosses, (a, (x1, y1, x2, y2))
+    assert page_errors == []

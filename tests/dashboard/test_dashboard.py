@@ -263,7 +263,7 @@ def test_live_tags_zone_events_and_reconnect(
 
 
 def test_reload_shows_latest_positions_without_new_fixes(
-    page: Page, page_errors: list[str], deployed: str
+    page: Page, page_errors: list[str], deployed: str, screenshot_dir: Path
 ) -> None:
     base_url = deployed
     walk(base_url, TAG_WEST, (5.5, 2.2), (1.0, 1.0))
@@ -271,6 +271,8 @@ def test_reload_shows_latest_positions_without_new_fixes(
     # Nothing new is posted: what the page shows comes from the latest-positions fetch.
     wait_for_tag_near(page, TAG_WEST, 1.0, 1.0)
     expect(page.locator(f'[data-testid="tag-row"][data-tag-id="{TAG_WEST}"]')).to_contain_text("West room")
+    expect(page.get_by_test_id("tags-empty")).to_be_hidden()
+    page.screenshot(path=str(screenshot_dir / "dashboard-after-reload.png"))
     assert page_errors == []
 
 
@@ -341,7 +343,7 @@ def test_floorplan_image_is_drawn_when_the_floor_has_one(
 
 
 def test_a_floor_without_an_uploaded_image_falls_back_to_walls(
-    page: Page, page_errors: list[str], live_server
+    page: Page, page_errors: list[str], live_server, screenshot_dir: Path
 ) -> None:
     site_id = "dash-image-missing"
     document = {
@@ -356,11 +358,12 @@ def test_a_floor_without_an_uploaded_image_falls_back_to_walls(
     put_deployment(live_server.base_url, site_id, document)
     open_dashboard(page, live_server.base_url, site_id)
     page.wait_for_function("() => window.locus.floorplan === 'error'", timeout=WAIT_MS)
+    page.screenshot(path=str(screenshot_dir / "dashboard-floorplan-missing.png"))
     assert page_errors == []
 
 
 def test_a_crowd_of_tags_lands_in_state_and_the_list(
-    page: Page, page_errors: list[str], live_server
+    page: Page, page_errors: list[str], live_server, screenshot_dir: Path
 ) -> None:
     site_id = "dash-crowd"
     document = {**DEPLOYMENT, "site": {"id": site_id, "name": "Crowded flat"}, "tags": []}
@@ -383,6 +386,7 @@ def test_a_crowd_of_tags_lands_in_state_and_the_list(
     )
     expect(page.get_by_test_id("tag-row")).to_have_count(n_tags, timeout=WAIT_MS)
     expect(page.get_by_test_id("tag-count")).to_have_text(str(n_tags))
+    page.screenshot(path=str(screenshot_dir / "dashboard-crowd.png"))
     assert page_errors == []
 
 
@@ -600,7 +604,9 @@ def test_pan_zoom_and_follow_a_tag(page: Page, page_errors: list[str], deployed:
     assert page_errors == []
 
 
-def test_root_opens_the_site_in_use(page: Page, page_errors: list[str], live_server, deployed: str) -> None:
+def test_root_opens_the_site_in_use(
+    page: Page, page_errors: list[str], live_server, deployed: str, screenshot_dir: Path
+) -> None:
     """`/` without ?site= opens the site whose newest fix is newest, not the first by name."""
     put_deployment(live_server.base_url, "aaa-idle", site_document("aaa-idle"))
     post_uwb(deployed, uwb_reports(TAG_WEST, 2.0, 1.5))
@@ -608,6 +614,7 @@ def test_root_opens_the_site_in_use(page: Page, page_errors: list[str], live_ser
     expect(page.get_by_test_id("connection-status")).to_have_attribute("data-state", "connected", timeout=WAIT_MS)
     assert page.evaluate("window.locus.siteId") == SITE_ID
     expect(page.locator("#site-select")).to_have_value(SITE_ID)
+    page.screenshot(path=str(screenshot_dir / "dashboard-root.png"))
     assert page_errors == []
 
 
@@ -799,7 +806,9 @@ def test_a_read_key_cannot_edit(browser: Browser, live_server, deployed: str, sc
     context.close()
 
 
-def test_keyboard_and_screen_reader_basics(page: Page, page_errors: list[str], deployed: str) -> None:
+def test_keyboard_and_screen_reader_basics(
+    page: Page, page_errors: list[str], deployed: str, screenshot_dir: Path
+) -> None:
     """Every control has a name, focus starts at a skip link and goes through the top bar in
     reading order, and text colours keep WCAG AA contrast on the card background."""
     open_dashboard(page, deployed)
@@ -843,6 +852,7 @@ def test_keyboard_and_screen_reader_basics(page: Page, page_errors: list[str], d
     view = page.evaluate("window.locus.view")
     assert float(form.get_by_label("x, m").input_value()) == pytest.approx(view["centerX"], abs=0.02)
     assert float(form.get_by_label("y, m").input_value()) == pytest.approx(view["centerY"], abs=0.02)
+    page.screenshot(path=str(screenshot_dir / "editor-keyboard-anchor.png"))
     page.keyboard.press("Escape")
     expect(form).to_have_count(0)
     assert page_errors == []
@@ -907,7 +917,14 @@ RENDER_HARNESS = """async ([tags, zones, probes]) => {
   const ctx = canvas.getContext('2d');
   const pixel = ([x, y]) => [...ctx.getImageData(Math.round(view.sx(x) * view.dpr), Math.round(view.sy(y) * view.dpr), 1, 1).data];
   const out = {pixels: probes.map(pixel), tagLabels: view.tagLabelBoxes, zoneLabels: view.zoneLabelBoxes};
-  box.remove();
+  // A picture of the frame stays for the test's screenshot (the canvas is cleared on its next resize).
+  document.getElementById('harness')?.remove();
+  const img = new Image();
+  img.src = canvas.toDataURL();
+  canvas.style.display = 'none';
+  box.append(img);
+  box.style.background = '#0d1117';
+  box.id = 'harness';
   return out;
 }"""
 ROOM = [{"id": "R", "floor": "f", "name": "Open plan office", "polygon": [[0, 0], [10, 0], [10, 10], [0, 10]]}]
@@ -922,7 +939,9 @@ def overlapping(a: dict, b: dict) -> bool:
     return a["x"] < b["x"] + b["w"] and b["x"] < a["x"] + a["w"] and a["y"] < b["y"] + b["h"] and b["y"] < a["y"] + a["h"]
 
 
-def test_trail_segments_take_the_colour_of_their_own_fix_method(page: Page, page_errors: list[str], deployed: str) -> None:
+def test_trail_segments_take_the_colour_of_their_own_fix_method(
+    page: Page, page_errors: list[str], deployed: str, screenshot_dir: Path
+) -> None:
     """A trail that went uwb then wifi is drawn blue (uwb) where it was uwb and green (wifi)
     where it was wifi, not recoloured whole by the latest method."""
     open_dashboard(page, deployed)
@@ -930,18 +949,22 @@ def test_trail_segments_take_the_colour_of_their_own_fix_method(page: Page, page
     tag = drawn_tag("t", 9.0, 5.0, trail, method="wifi")
     probes = [[2.5, 5.0], [7.5, 5.0], [5.0, 8.0]]
     uwb_px, wifi_px, background = page.evaluate(RENDER_HARNESS, [[tag], ROOM, probes])["pixels"]
+    page.locator("#harness").screenshot(path=str(screenshot_dir / "render-trail-methods.png"))
     # uwb is #4cc2ff (blue over green), wifi #3ddc97 (green over blue).
     assert uwb_px[2] - background[2] > 15 and uwb_px[2] > uwb_px[1], (uwb_px, background)
     assert wifi_px[1] - background[1] > 15 and wifi_px[1] > wifi_px[2], (wifi_px, background)
     assert page_errors == []
 
 
-def test_labels_keep_clear_of_each_other_and_of_zone_names(page: Page, page_errors: list[str], deployed: str) -> None:
+def test_labels_keep_clear_of_each_other_and_of_zone_names(
+    page: Page, page_errors: list[str], deployed: str, screenshot_dir: Path
+) -> None:
     open_dashboard(page, deployed)
     # A few tags, one on the zone's name: every one is labelled, none on another or on the name.
     few = [drawn_tag(f"walker-{k}", x, y) for k, (x, y) in enumerate([(5.0, 5.0), (5.3, 5.2), (2, 2), (8, 8), (5.1, 4.7)])]
     drawn = page.evaluate(RENDER_HARNESS, [few, ROOM, []])
     labels, names = drawn["tagLabels"], drawn["zoneLabels"]
+    page.locator("#harness").screenshot(path=str(screenshot_dir / "render-labels-few.png"))
     assert sorted(b["id"] for b in labels) == sorted(t["id"] for t in few)
     assert len(names) == 1
     for i, a in enumerate(labels):
@@ -950,6 +973,7 @@ def test_labels_keep_clear_of_each_other_and_of_zone_names(page: Page, page_erro
     # A crowd: labels where they fit, never on top of each other.
     crowd = [drawn_tag(f"crowd-{k:02d}", 3.0 + 0.25 * (k % 8), 3.0 + 0.25 * (k // 8)) for k in range(40)]
     labels = page.evaluate(RENDER_HARNESS, [crowd, ROOM, []])["tagLabels"]
+    page.locator("#harness").screenshot(path=str(screenshot_dir / "render-labels-crowd.png"))
     assert 5 <= len(labels) < 40
     for i, a in enumerate(labels):
         assert not any(overlapping(a, b) for b in labels[i + 1:]), a
@@ -1010,12 +1034,21 @@ ANCHOR_HARNESS = """async ([anchors, walls]) => {
   view.draw([], {});
   const out = {labels: view.anchorLabelBoxes,
                walls: walls.map(w => [view.sx(w.from[0]), view.sy(w.from[1]), view.sx(w.to[0]), view.sy(w.to[1])])};
-  box.remove();
+  // A picture of the frame stays for the test's screenshot (the canvas is cleared on its next resize).
+  document.getElementById('harness')?.remove();
+  const img = new Image();
+  img.src = canvas.toDataURL();
+  canvas.style.display = 'none';
+  box.append(img);
+  box.style.background = '#0d1117';
+  box.id = 'harness';
   return out;
 }"""
 
 
-def test_anchor_labels_keep_off_walls_and_each_other(page: Page, page_errors: list[str], deployed: str) -> None:
+def test_anchor_labels_keep_off_walls_and_each_other(
+    page: Page, page_errors: list[str], deployed: str, screenshot_dir: Path
+) -> None:
     """Anchors a hand apart in a room's corners, on its walls: each id finds a spot of its own
     that crosses no wall."""
     open_dashboard(page, deployed)
@@ -1024,6 +1057,7 @@ def test_anchor_labels_keep_off_walls_and_each_other(page: Page, page_errors: li
     spots = [(0.05, 0.05), (0.35, 0.05), (0.05, 0.35), (4.75, 3.0), (5.25, 3.0), (4.75, 3.35), (9.95, 5.95), (9.6, 5.95)]
     anchors = [{"id": f"A{k}", "index": k, "floor": "f", "x_m": x, "y_m": y, "z_m": 2.0} for k, (x, y) in enumerate(spots)]
     drawn = page.evaluate(ANCHOR_HARNESS, [anchors, walls])
+    page.locator("#harness").screenshot(path=str(screenshot_dir / "render-anchor-labels.png"))
     labels = drawn["labels"]
     assert sorted(b["id"] for b in labels) == sorted(a["id"] for a in anchors)
     for i, a in enumerate(labels):

@@ -4,7 +4,7 @@
 // Three modes share the map: Live, Replay (replay.js) and Edit (editor.js, admin keys only).
 
 import { FloorView, methodColor, knownMethods } from "/static/render.js";
-import { ApiError, apiFetch, enc, getJSON, getKey, imageObjectUrl, setKey } from "/static/api.js";
+import { apiFetch, enc, getJSON, getKey, imageObjectUrl, setKey } from "/static/api.js";
 import { createReplay } from "/static/replay.js";
 import { createEditor } from "/static/editor.js";
 
@@ -1062,4 +1062,3 @@ function paint(nowMs) {
 setMode(new URL(location.href).searchParams.get("mode") ?? "live");
 requestAnimationFrame(frame);
 loadSites();
-export { ApiError };

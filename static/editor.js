@@ -172,7 +172,7 @@ export function createEditor(ctx) {
   const numberInput = (value, step = "0.01", extra = {}) =>
     el("input", { type: "number", step, value: value ?? "", inputmode: "decimal", required: true, ...extra });
 
-  function buttons(onSave, onDelete, saveLabel = "Save") {
+  function buttons(onDelete, saveLabel = "Save") {
     const row = el("div", { class: "form-buttons" });
     const saveButton = el("button", { type: "submit", class: "primary", "data-testid": "item-save" }, saveLabel);
     row.append(saveButton);
@@ -229,7 +229,7 @@ export function createEditor(ctx) {
         field("y, m", "y_m", numberInput(anchor.y_m)),
         field("z, m", "z_m", numberInput(anchor.z_m ?? 2))),
       field("Role", "role", role),
-      buttons(null, isNew ? null : async () => {
+      buttons(isNew ? null : async () => {
         if (await save("DELETE", `anchors/${enc(anchor.id)}`, undefined, { okText: `Anchor ${anchor.id} deleted.` })) clearSelection();
       }, isNew ? "Add anchor" : "Save"),
     );
@@ -260,7 +260,7 @@ export function createEditor(ctx) {
       field("Name", "name", el("input", { type: "text", value: zone.name ?? "", autocomplete: "off", maxlength: "200" })),
       checks,
       el("p", { class: "muted small" }, `${zone.polygon.length} corners. ${isNew ? "" : "Drag a corner on the map to move it."}`),
-      buttons(null, isNew ? null : async () => {
+      buttons(isNew ? null : async () => {
         if (await save("DELETE", `zones/${enc(zone.id)}`, undefined, { okText: `Zone ${zone.id} deleted.` })) clearSelection();
       }, isNew ? "Add zone" : "Save"),
     );
@@ -286,7 +286,7 @@ export function createEditor(ctx) {
       el("h3", {}, `Wall ${index + 1}`),
       el("p", { class: "muted small" }, `From ${fmt(wall.from)} to ${fmt(wall.to)} m`),
       field("Attenuation, dB", "attenuation_db", numberInput(wall.attenuation_db ?? 5, "0.5", { min: "0", max: "100" })),
-      buttons(null, async () => {
+      buttons(async () => {
         const walls = floor().walls.filter((_, i) => i !== index);
         if (await saveFloor({ walls }, "Wall deleted.")) clearSelection();
       }),

@@ -7,6 +7,7 @@ import { FloorView, methodColor, knownMethods } from "/static/render.js";
 import { apiFetch, enc, getJSON, getKey, imageObjectUrl, setKey } from "/static/api.js";
 import { createReplay } from "/static/replay.js";
 import { createEditor } from "/static/editor.js";
+import { createStatus } from "/static/status.js";
 
 const TRAIL_LENGTH = 20;
 const EVENT_LOG_LENGTH = 20;
@@ -238,6 +239,7 @@ function applyFix(fix) {
   track.trail.push([x, y, fix.method]);
   if (track.trail.length > TRAIL_LENGTH) track.trail.shift();
   locus.state[fix.tag_id] = fix;
+  status.noteFix(fix);
   dirty = true;
 }
 
@@ -540,6 +542,7 @@ async function selectSite(siteId) {
   selectFloor(floors.some((f) => f.id === wantedFloor) ? wantedFloor : floors[0]?.id ?? null);
   replay.siteChanged();
   editor.siteChanged();
+  status.siteChanged();
   fetchLatest(gen);
   fetchOccupancy(gen);
   connect();
@@ -728,7 +731,7 @@ function refreshPanel(nowS) {
     if (option.textContent !== text) option.textContent = text;
   }
   refreshZones();
-  if (locus.mode === "live") refreshLegend(methodCounts);
+  if (locus.mode === "live" || locus.mode === "status") refreshLegend(methodCounts);
 }
 
 let zonesKey = "";
@@ -752,7 +755,7 @@ let detailKey = "";
 /** The card for the selected tag: where, how, and from which anchors; with Follow. */
 function refreshDetail(nowS) {
   const box = $("tag-detail");
-  const track = selectedId && locus.mode === "live" ? tracks.get(selectedId) : null;
+  const track = selectedId && (locus.mode === "live" || locus.mode === "status") ? tracks.get(selectedId) : null;
   if (!track) { box.hidden = true; detailKey = ""; return; }
   const f = track.fix;
   const zone = f.zone_id ? zonesById.get(f.zone_id)?.name ?? f.zone_id : "—";
@@ -857,13 +860,15 @@ const context = {
 };
 const replay = createReplay(context);
 const editor = createEditor(context);
+const status = createStatus(context);
 
 function setMode(mode) {
-  if (!["live", "replay", "edit"].includes(mode)) mode = "live";
+  if (!["live", "replay", "edit", "status"].includes(mode)) mode = "live";
   if (mode === locus.mode && document.body.dataset.mode === mode) return;
   const previous = locus.mode;
   if (previous === "replay") replay.leave();
   if (previous === "edit") editor.leave();
+  if (previous === "status") status.leave();
   locus.mode = mode;
   document.body.dataset.mode = mode;
   for (const b of document.querySelectorAll(".modes .mode")) b.setAttribute("aria-pressed", String(b.dataset.mode === mode));
@@ -873,7 +878,8 @@ function setMode(mode) {
   $("legend").replaceChildren();
   if (mode === "replay") replay.enter();
   if (mode === "edit") editor.enter();
-  if (mode !== "live") setFollow(null);
+  if (mode === "status") status.enter();
+  if (mode === "replay" || mode === "edit") setFollow(null);
   panelUrgent = dirty = true;
 }
 for (const b of document.querySelectorAll(".modes .mode")) b.onclick = () => setMode(b.dataset.mode);
@@ -937,7 +943,7 @@ function endPointer(event) {
   if (d.moved) return;
   // A click, not a drag.
   if (locus.mode === "edit") { editor.click(px, py, event); return; }
-  if (locus.mode === "live") {
+  if (locus.mode === "live" || locus.mode === "status") {
     const visible = [...tracks.values()].filter((t) => t.fix.floor === locus.floorId);
     selectedId = view.pick(visible, px, py);
     if (selectedId !== locus.following) setFollow(null);
@@ -1020,7 +1026,8 @@ function paint(nowMs) {
     if (t.stale !== stale) { t.stale = stale; dirty = true; }
     visible.push(t);
   }
-  if (locus.mode === "live" && locus.following) {
+  const liveLike = locus.mode === "live" || locus.mode === "status";
+  if (liveLike && locus.following) {
     const t = tracks.get(locus.following);
     if (t && t.fix.floor === locus.floorId) view.centerOn(t.dispX, t.dispY);
   }
@@ -1056,6 +1063,7 @@ function paint(nowMs) {
     $("fix-rate").textContent = rate >= 10 ? String(Math.round(rate)) : rate.toFixed(1);
     rateWindowFixes = locus.fixesReceived;
     rateWindowStartMs = nowMs;
+    status.tick();
   }
 }
 

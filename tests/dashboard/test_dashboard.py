@@ -528,7 +528,7 @@ def test_no_horizontal_overflow_at_phone_tablet_and_desktop_widths(
     # Tag labels never sit on zone names or on each other: both are drawn here.
     assert page.evaluate("window.locus.view.tagLabels") == 2
     page.screenshot(path=str(screenshot_dir / f"dashboard-live-{width}.png"), full_page=True)
-    for mode in ("replay", "edit"):
+    for mode in ("replay", "edit", "status"):
         page.get_by_test_id(f"mode-{mode}").click()
         expect(page.locator(f'[data-panel="{mode}"]')).to_be_visible()
         assert no_horizontal_overflow(page) <= 0, mode
@@ -1069,4 +1069,33 @@ def test_anchor_labels_keep_off_walls_and_each_other(
             else:
                 crosses = a["y"] < y1 < a["y"] + a["h"] and min(x1, x2) < a["x"] + a["w"] and a["x"] < max(x1, x2)
             assert not crosses, (a, (x1, y1, x2, y2))
+    assert page_errors == []
+
+
+# ---------------------------------------------------------------- system status
+
+def test_status_shows_the_server_the_traffic_and_each_anchor(
+    page: Page, page_errors: list[str], live_server, screenshot_dir: Path
+) -> None:
+    base_url = live_server.base_url
+    site_id = "dash-status"
+    put_deployment(base_url, site_id, site_document(site_id))
+    open_mode(page, base_url, site_id, "status")
+    expect(page.get_by_test_id("status-ready")).to_contain_text("Ready", timeout=WAIT_MS)
+    # This page's own websocket, counted by the next poll once connected.
+    page.wait_for_function("() => window.locus.status.clients >= 1", timeout=WAIT_MS)
+    expect(page.get_by_test_id("status-method")).not_to_contain_text("…")
+    expect(page.get_by_test_id("status-models")).not_to_contain_text("…")
+    # DA1..DA4 are listed; none has been used by a fix this page saw yet.
+    rows = page.get_by_test_id("status-anchor")
+    expect(rows).to_have_count(4)
+    expect(page.locator('[data-testid="status-anchor"][data-anchor-id="DA1"]')).to_have_attribute("data-health", "unseen")
+    walk(base_url, "status-walker", (1.0, 1.0), (2.0, 1.5), site_id=site_id)
+    expect(page.locator('[data-testid="status-anchor"][data-anchor-id="DA1"]')).to_have_attribute("data-health", "ok",
+                                                                                               timeout=WAIT_MS)
+    # The next poll turns the counters into rates: UWB reports came in and uwb fixes went out.
+    page.wait_for_function("() => (window.locus.status.reportRates.uwb ?? 0) > 0 && (window.locus.status.fixRates.uwb ?? 0) > 0",
+                           timeout=WAIT_MS)
+    expect(page.get_by_test_id("status-fixes").first).to_contain_text("uwb")
+    page.screenshot(path=str(screenshot_dir / "status.png"), full_page=True)
     assert page_errors == []

@@ -42,6 +42,7 @@ export function createStatus(ctx) {
   const anchors = new Map(); // id -> {lastS, seen, nlos}: fixes that used it or judged it NLOS
   const state = { ready: null, clients: null, reportRates: {}, fixRates: {}, model: null, settings: null };
   window.locus.status = state;
+  state.refresh = () => poll(); // the testing hook: poll now rather than in up to 5 s
 
   function row(label, value, testid) {
     return el("div", { class: "stat", "data-testid": testid }, el("dt", {}, label), el("dd", {}, value));

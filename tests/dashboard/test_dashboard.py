@@ -1082,8 +1082,13 @@ def test_status_shows_the_server_the_traffic_and_each_anchor(
     put_deployment(base_url, site_id, site_document(site_id))
     open_mode(page, base_url, site_id, "status")
     expect(page.get_by_test_id("status-ready")).to_contain_text("Ready", timeout=WAIT_MS)
-    # This page's own websocket, counted by the next poll once connected.
-    page.wait_for_function("() => window.locus.status.clients >= 1", timeout=WAIT_MS)
+    # This page's own websocket, counted once the server has taken its key.
+    for _ in range(50):
+        page.evaluate("window.locus.status.refresh()")
+        if page.evaluate("window.locus.status.clients") >= 1:
+            break
+        page.wait_for_timeout(100)
+    assert page.evaluate("window.locus.status.clients") >= 1
     expect(page.get_by_test_id("status-method")).not_to_contain_text("…")
     expect(page.get_by_test_id("status-models")).not_to_contain_text("…")
     # DA1..DA4 are listed; none has been used by a fix this page saw yet.
@@ -1094,8 +1099,9 @@ def test_status_shows_the_server_the_traffic_and_each_anchor(
     expect(page.locator('[data-testid="status-anchor"][data-anchor-id="DA1"]')).to_have_attribute("data-health", "ok",
                                                                                                timeout=WAIT_MS)
     # The next poll turns the counters into rates: UWB reports came in and uwb fixes went out.
-    page.wait_for_function("() => (window.locus.status.reportRates.uwb ?? 0) > 0 && (window.locus.status.fixRates.uwb ?? 0) > 0",
-                           timeout=WAIT_MS)
+    page.evaluate("window.locus.status.refresh()")
+    rates = page.evaluate("[window.locus.status.reportRates.uwb, window.locus.status.fixRates.uwb]")
+    assert rates[0] > 0 and rates[1] > 0, rates
     expect(page.get_by_test_id("status-fixes").first).to_contain_text("uwb")
     page.screenshot(path=str(screenshot_dir / "status.png"), full_page=True)
     assert page_errors == []

@@ -27,6 +27,7 @@ if not os.environ.get("CI"):
 
 from playwright.sync_api import Browser, Page, expect, sync_playwright  # noqa: E402
 
+from tests.conftest import drain  # noqa: E402
 from tests.factories import png_floorplan  # noqa: E402
 
 SITE_ID = "dash-test"
@@ -866,6 +867,7 @@ def test_replay_shows_the_stored_track(page: Page, page_errors: list[str], live_
     tag_id = "replay-walker"
     put_deployment(base_url, site_id, site_document(site_id))
     walk(base_url, tag_id, (1.0, 1.0), (6.5, 2.0), site_id=site_id, speed_m_s=3.0)
+    drain(live_server)  # every report located and stored before the history is read
     stored = httpx.get(f"{base_url}/api/v1/positions", params={"tag_id": tag_id, "limit": 10000},
                        headers=AUTH, timeout=10).json()["positions"]
     assert len(stored) >= 10

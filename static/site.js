@@ -147,7 +147,7 @@ async function refreshSurveys() {
       }
     }
     tr.append(cell(String(s.id)), cell(s.kind), cell(where(s)), cell(s.tag_id),
-      cell(s.state + (s.stop_reason ? ` (${s.stop_reason})` : ""), `state ${s.state}`), cell(target),
+      cell(s.state + (s.stop_reason && s.stop_reason !== s.state ? ` (${s.stop_reason})` : ""), `state ${s.state}`), cell(target),
       cell(s.density_per_m2 == null ? null : String(s.density_per_m2)), actions);
     return tr;
   }));
@@ -236,11 +236,12 @@ async function refreshEfficacy() {
   $("accuracy-rows").replaceChildren(...rows.map(([k, v]) => {
     const tr = document.createElement("tr"); tr.append(cell(k), cell(String(v))); return tr;
   }));
-  for (const name of ["zone_density", "zone_identification", "holdout_cdf", "rp_accuracy"]) {
+  await Promise.all(["zone_density", "zone_identification", "holdout_cdf", "rp_accuracy"].map(async (name) => {
+    const url = await imageObjectUrl(`/api/v1/sites/${enc(siteId)}/efficacy/${name}.png`);
     if (plotUrls[name]) URL.revokeObjectURL(plotUrls[name]);
-    plotUrls[name] = await imageObjectUrl(`/api/v1/sites/${enc(siteId)}/efficacy/${name}.png`);
-    $(`plot-${name}`).src = plotUrls[name];
-  }
+    plotUrls[name] = url;
+    $(`plot-${name}`).src = url;
+  }));
 }
 
 // ------------------------------------------------------------------ tabs and refresh

@@ -504,6 +504,7 @@ async function refreshSiteOptions() {
 }
 
 async function selectSite(siteId) {
+  document.getElementById("site-link").href = `/static/site.html?site=${enc(siteId)}`;
   generation++;
   const gen = generation;
   disconnect();

@@ -158,3 +158,15 @@ def test_without_a_key_the_page_asks_for_one(browser, live_server, site, tmp_pat
     page.screenshot(path=str(_shots(tmp_path) / "site-signed-in.png"))
     assert errors == []
     page.context.close()
+
+
+def test_the_live_map_links_to_its_site_page(browser, live_server, site, tmp_path):
+    page, errors = _page(browser, live_server.admin_key, width=390)
+    page.goto(f"{live_server.base_url}/?site={SITE}")
+    link = page.get_by_test_id("site-link")
+    expect(link).to_have_attribute("href", f"/static/site.html?site={SITE}", timeout=WAIT_MS)
+    link.click()
+    expect(page.get_by_test_id("anchor-table").locator("tr[data-anchor='A1']")).to_be_visible(timeout=WAIT_MS)
+    assert page.evaluate("document.documentElement.scrollWidth - document.documentElement.clientWidth") <= 0
+    assert errors == []
+    page.context.close()

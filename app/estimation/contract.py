@@ -38,6 +38,9 @@ class SolveStatus(enum.IntEnum):
     NO_SIGNAL = 4
     # The method learns from a survey and the site's survey gave it nothing to learn.
     NOT_FITTED = 5
+    # Ranging: no subset of >= 3 of the report's ranges agrees on one position
+    # (:mod:`app.estimation.consensus`): wild ranges, no fix from them.
+    INCONSISTENT_RANGES = 6
 
 
 def get_params(estimator) -> dict:
@@ -173,6 +176,9 @@ class RangeBatch:
     tag_height_m : (n,) float, each tag's height (2D solves fix z to it).
     nlos_probability : (n, m) float, P(NLOS) from a window classifier where one judged the
         range (seed 001's SVMs), NaN elsewhere.
+    range_sigma_m : float or None, the site's LOS ranging sigma as estimated from its own
+        residuals (:mod:`app.estimation.ranging_noise`); None: each method's own
+        ``range_sigma_m`` (the setting).
     """
 
     ranges_m: np.ndarray
@@ -180,6 +186,7 @@ class RangeBatch:
     fp_power_dbm: np.ndarray
     tag_height_m: np.ndarray
     nlos_probability: np.ndarray
+    range_sigma_m: float | None = None
 
     @classmethod
     def of(cls, ranges_m, *, rx_power_dbm=None, fp_power_dbm=None, tag_height_m=1.0,
@@ -214,7 +221,11 @@ class RangeBatch:
 
     def take(self, rows) -> RangeBatch:
         return RangeBatch(self.ranges_m[rows], self.rx_power_dbm[rows], self.fp_power_dbm[rows],
-                          self.tag_height_m[rows], self.nlos_probability[rows])
+                          self.tag_height_m[rows], self.nlos_probability[rows], self.range_sigma_m)
+
+    def sigma_or(self, default_m: float) -> float:
+        """The batch's estimated ranging sigma where it has one, else ``default_m``."""
+        return float(default_m) if self.range_sigma_m is None else float(self.range_sigma_m)
 
 
 @dataclass(frozen=True)

@@ -19,12 +19,13 @@ remain, otherwise all ranges with the NLOS ones down-weighted.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
 
 from app.estimation.checks import as_anchors, as_ranges, check_positive
+from app.estimation.consensus import consistent_ranges
 from app.estimation.contract import Estimate, RangeBatch
 from app.estimation.trilateration import (
     RangeSolution,
@@ -281,6 +282,16 @@ def locate_uwb(
     has_diag &= valid
     power_nlos &= valid
 
+    # Wild ranges first (app.estimation.consensus): a range tens of metres off is no NLOS
+    # excess to down-weight, and a fit pulled by it leaves the residual screen nothing to
+    # start from. Ranges outside the consistent subset are dropped (and reported NLOS).
+    consensus = consistent_ranges(anchors, ranges, tag_height_m=tag_height_m)
+    wild = valid & ~consensus.used_mask
+    valid = valid & consensus.used_mask
+    ranges = np.where(valid, ranges, np.nan)
+    has_diag &= valid
+    power_nlos &= valid
+
     nlos = power_nlos.copy()
     need = np.flatnonzero((valid & ~has_diag).any(axis=1))
     if need.size:
@@ -306,8 +317,12 @@ def locate_uwb(
         anchors, solve_with, weights=weights, tag_height_m=tag_height_m, dimension=dimension,
         range_sigma_m=range_sigma_m, loss=loss,
     )
+    if consensus.inconsistent.any():
+        status = solution.status.copy()
+        status[consensus.inconsistent] = SolveStatus.INCONSISTENT_RANGES
+        solution = replace(solution, status=status)
     return UwbFix(
-        solution=solution, used_mask=weights > 0, nlos_mask=nlos, los_only=los_only
+        solution=solution, used_mask=weights > 0, nlos_mask=nlos | wild, los_only=los_only & ~consensus.inconsistent
     )
 
 
@@ -365,7 +380,8 @@ class ScreenedUwb(_RangingMethod):
         ranges, rx, fp = batch.ranges_m, batch.rx_power_dbm, batch.fp_power_dbm
         window = batch.nlos_probability if np.isfinite(batch.nlos_probability).any() else None
         common = dict(rx_power_dbm=rx, fp_power_dbm=fp, tag_height_m=batch.tag_height_m,
-                      range_sigma_m=self.range_sigma_m, power_threshold_db=self.nlos_power_threshold_db)
+                      range_sigma_m=batch.sigma_or(self.range_sigma_m),
+                      power_threshold_db=self.nlos_power_threshold_db)
         if self.rule_only:
             fix = locate_uwb(anchors, ranges, nlos_weight=1.0, nlos_probability=window, **common)
         elif self.nlos_classifier != "diagnostics":

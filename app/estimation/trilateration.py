@@ -1033,35 +1033,89 @@ class _RangingMethod:
 
 class RangeLeastSquares(_RangingMethod):
     """``lss``: plain range least squares on every range, no screen (seed 001's LSS; seed 000
-    eq. 2), by :func:`solve_ranges`. range_sigma_m : the unit-weight range sigma (m)."""
+    eq. 2), by :func:`solve_ranges`. range_sigma_m : the unit-weight range sigma (m).
+
+    One guard the papers' LSS has not: a report whose fit leaves a residual above
+    ``consensus.GROSS_RANGE_ERROR_M`` holds a wild range, and is solved on its consistent
+    subset instead (:func:`app.estimation.consensus.consistent_ranges`), or gets
+    INCONSISTENT_RANGES; every other report is plain LSS."""
 
     def __init__(self, *, range_sigma_m: float = 0.05):
         self.range_sigma_m = range_sigma_m
 
     def predict(self, batch: RangeBatch) -> Estimate:
+        from app.estimation.consensus import consistent_ranges
+
         anchors = self._anchors(batch)
-        sol = solve_ranges(anchors, batch.ranges_m, tag_height_m=batch.tag_height_m,
-                           range_sigma_m=self.range_sigma_m)
+        sigma = batch.sigma_or(self.range_sigma_m)
+        sol = solve_ranges(anchors, batch.ranges_m, tag_height_m=batch.tag_height_m, range_sigma_m=sigma)
         valid = np.isfinite(batch.ranges_m)
-        return estimate_from_solution(sol, valid, np.zeros_like(valid), "lss")
+        consensus = consistent_ranges(anchors, batch.ranges_m, tag_height_m=batch.tag_height_m,
+                                      position_m=np.where(sol.ok[:, None], sol.position_m, np.nan))
+        sol, used = _resolve_on_consensus(anchors, batch, sol, consensus, sigma)
+        return estimate_from_solution(sol, used, np.zeros_like(valid), "lss")
+
+
+def _resolve_on_consensus(anchors, batch: RangeBatch, sol: RangeSolution, consensus, sigma: float):
+    """``sol`` with the rows whose subsets were searched solved again on their consistent
+    subset, and INCONSISTENT_RANGES where there is none; returns (solution, used mask)."""
+    valid = np.isfinite(batch.ranges_m)
+    redo = np.flatnonzero(consensus.searched & ~consensus.inconsistent)
+    if redo.size:
+        sub = solve_ranges(anchors, np.where(consensus.used_mask[redo], batch.ranges_m[redo], np.nan),
+                           tag_height_m=batch.tag_height_m[redo], range_sigma_m=sigma)
+        sol = _put_rows(sol, redo, sub)
+    if consensus.inconsistent.any():
+        status = sol.status.copy()
+        status[consensus.inconsistent] = SolveStatus.INCONSISTENT_RANGES
+        sol = _replace(sol, status=status)
+    return sol, valid & consensus.used_mask
+
+
+def _replace(sol: RangeSolution, **changes) -> RangeSolution:
+    from dataclasses import replace
+
+    return replace(sol, **changes)
+
+
+def _put_rows(sol: RangeSolution, rows: np.ndarray, sub: RangeSolution) -> RangeSolution:
+    """``sol`` with ``rows`` replaced by the rows of ``sub`` (same order)."""
+    out = {}
+    for name in RangeSolution.__dataclass_fields__:
+        values = getattr(sol, name).copy()
+        values[rows] = getattr(sub, name)
+        out[name] = values
+    return RangeSolution(**out)
 
 
 class LinearLeastSquares(_RangingMethod):
     """``llse``: linearised least squares only (seed 003 eqs. 5-11), its covariance the CRLB
-    at the fix (isotropic, sigma = ``range_sigma_m``)."""
+    at the fix (isotropic, sigma = ``range_sigma_m``).
+
+    Guarded as ``lss`` is: where the LLSE fix leaves a residual above
+    ``consensus.GROSS_RANGE_ERROR_M``, LLSE on the consistent subset, or INCONSISTENT_RANGES."""
 
     def __init__(self, *, range_sigma_m: float = 0.05):
         self.range_sigma_m = range_sigma_m
 
     def predict(self, batch: RangeBatch) -> Estimate:
+        from app.estimation.consensus import consistent_ranges
         from app.estimation.fusion import isotropic_covariance
 
         anchors = self._anchors(batch)
-        position, status = llse(anchors, batch.ranges_m, tag_height_m=batch.tag_height_m)
-        valid = np.isfinite(batch.ranges_m)
+        sigma = batch.sigma_or(self.range_sigma_m)
+        ranges = batch.ranges_m
+        position, status = llse(anchors, ranges, tag_height_m=batch.tag_height_m)
+        consensus = consistent_ranges(anchors, ranges, tag_height_m=batch.tag_height_m, position_m=position)
+        redo = np.flatnonzero(consensus.searched & ~consensus.inconsistent)
+        if redo.size:
+            position[redo], status[redo] = llse(anchors, np.where(consensus.used_mask[redo], ranges[redo], np.nan),
+                                                tag_height_m=batch.tag_height_m[redo])
+        status[consensus.inconsistent] = SolveStatus.INCONSISTENT_RANGES
+        valid = np.isfinite(ranges) & consensus.used_mask
         ok = status == SolveStatus.OK
-        sigma = crlb_rmse_2d(anchors, np.where(ok[:, None], position, 0.0), range_sigma_m=self.range_sigma_m,
-                             mask=valid)
+        position[~ok] = np.nan
+        sigma = crlb_rmse_2d(anchors, np.where(ok[:, None], position, 0.0), range_sigma_m=sigma, mask=valid)
         covariance = np.where(ok[:, None, None], isotropic_covariance(sigma), np.nan)
         n = ok.size
         return Estimate(position_m=position, covariance_m2=covariance, status=status.astype(np.int8),

@@ -206,3 +206,17 @@ def test_tau_counts_each_scans_rp_accuracy_without_the_scan():
     accuracy = _leave_one_out_accuracy(predicted, np.array([True, True, False, True]))
     np.testing.assert_array_equal(accuracy[:3], [0.5, 0.5, 1.0])
     assert np.isnan(accuracy[3])  # no other scan was predicted as "b"
+
+
+@pytest.mark.parametrize("method", ["auto", "uwb", "lss", "llse"])
+def test_a_wild_range_is_left_out_and_two_give_no_fix_with_a_reason(doc, method):
+    """Issue 10 item 1: one range 300 m off among three good ones is solved on the three;
+    two wild ranges of four admit no consistent subset."""
+    engine = engine_for(doc, method=method)
+    one = uwb(doc, "t", 3.0, 6.0, 1.0, bias_m={"A3": 300.0})
+    two = uwb(doc, "u", 3.0, 6.0, 1.0, bias_m={"A3": 300.0, "A1": 120.0})
+    result = engine.locate([one, two])
+    assert result.reasons == [None, "inconsistent_ranges"]
+    fix = result.fixes[0]
+    assert math.hypot(fix.x_m - 3.0, fix.y_m - 6.0) < 0.05
+    assert "A3" not in fix.anchors_used

@@ -80,7 +80,12 @@ class Settings(BaseSettings):
     )
     auto_register_tags: bool = Field(default=True, description="Register an unknown tag on the site its first report names.")
     default_tag_height_m: float = Field(default=1.0, ge=0.0, le=10.0, description="Height of tags that do not give theirs.")
-    range_sigma_m: float = Field(default=0.05, gt=0.0, description="LOS ranging 1-sigma used for covariances.")
+    range_sigma_m: float = Field(default=0.05, gt=0.0, description="LOS ranging 1-sigma used for covariances "
+                                 "(with LOCUS_RANGE_SIGMA_ESTIMATE, only until a site's own estimate is in).")
+    range_sigma_estimate: bool = Field(
+        default=True, description="Estimate each site floor's ranging sigma from the residuals of its redundant fixes "
+                                  "(and its located survey) and use it in the NLOS residual screen and the covariances; "
+                                  "false = LOCUS_RANGE_SIGMA_M everywhere.")
     nlos_power_threshold_db: float = Field(
         default=4.0, description="rx_power_dbm - fp_power_dbm above this marks a range NLOS (83% right on real DW1000 data)."
     )

@@ -1106,7 +1106,9 @@ class LinearLeastSquares(_RangingMethod):
         sigma = batch.sigma_or(self.range_sigma_m)
         ranges = batch.ranges_m
         position, status = llse(anchors, ranges, tag_height_m=batch.tag_height_m)
-        consensus = consistent_ranges(anchors, ranges, tag_height_m=batch.tag_height_m, position_m=position)
+        # Consistency is the ranges' (their least-squares fit's), not the linearisation's: an
+        # LLSE fix of 3 NLOS ranges may leave a residual its LS fit does not.
+        consensus = consistent_ranges(anchors, ranges, tag_height_m=batch.tag_height_m)
         redo = np.flatnonzero(consensus.searched & ~consensus.inconsistent)
         if redo.size:
             position[redo], status[redo] = llse(anchors, np.where(consensus.used_mask[redo], ranges[redo], np.nan),

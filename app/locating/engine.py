@@ -43,7 +43,8 @@ from app.estimation.fusion import fuse_positions
 from app.estimation.geometry import distance_to_polygon_m
 from app.estimation.los_classifiers import DiagnosticsClassifier, NlosBiasModel, WindowStatisticsSvm
 from app.estimation.methods import ESTIMATORS, METHODS, NLOS_CLASSIFIERS, build
-from app.estimation.nlos import DEFAULT_POWER_THRESHOLD_DB
+from app.estimation.nlos import DEFAULT_POWER_THRESHOLD_DB, nlos_from_power
+from app.estimation.ranging_noise import UNKNOWN_SIGMA_M, RangingNoise
 from app.estimation.tracking import PositionTracker, TrackerSettings
 from app.locating.reports import Fix, Report, UwbReport, WifiScanReport, ZoneEvent
 from app.locating.site_model import FloorModel, SiteModel
@@ -64,6 +65,9 @@ class EngineSettings:
     method: str = "auto"
     default_tag_height_m: float = 1.0
     range_sigma_m: float = 0.05
+    # Each floor's ranging sigma estimated from its own redundant fixes
+    # (:mod:`app.estimation.ranging_noise`), ``range_sigma_m`` only until it is in.
+    range_sigma_estimate: bool = True
     nlos_power_threshold_db: float = DEFAULT_POWER_THRESHOLD_DB
     nlos_weight: float = 0.1
     wifi_fallback_after_s: float = 2.0
@@ -115,6 +119,7 @@ class EngineSettings:
             method=method or settings.method,
             default_tag_height_m=settings.default_tag_height_m,
             range_sigma_m=settings.range_sigma_m,
+            range_sigma_estimate=settings.range_sigma_estimate,
             nlos_power_threshold_db=settings.nlos_power_threshold_db,
             nlos_weight=settings.nlos_weight,
             wifi_fallback_after_s=settings.wifi_fallback_after_s,
@@ -186,6 +191,8 @@ class _Rows:
         self.selected = np.zeros(n, dtype=bool)  # went through seed 001's selection
         self.los_only = np.zeros(n, dtype=bool)
         self.los_count = np.zeros(n, dtype=np.int64)
+        # The ranging sigma each UWB report was located with (NaN: the setting's).
+        self.range_sigma_m = np.full(n, np.nan)
         self.quality: dict[str, np.ndarray] = {}
 
     def fail(self, rows, reason: str) -> None:
@@ -374,6 +381,8 @@ class MethodEngine:
         self._plain: dict[tuple, object] = {}
         self._newest_s = -np.inf
         self._trained: dict[str, object] = {}  # the batch's snapshot of each site's models
+        # Per (site, geometry, floor): the ranging sigma estimated from the fixes' residuals.
+        self._noise: dict[tuple, RangingNoise] = {}
 
     def state_counts(self) -> dict[str, int]:
         return {"tags": len(self._tags),
@@ -487,9 +496,40 @@ class MethodEngine:
             p_window = np.full(r_f.shape, np.nan)
             if use_windows:
                 p_window, r_f = self._windows(svm, model, floor, [batch[j] for j in local.tolist()], r_f)
-            inputs = RangeBatch(r_f, rx_dbm[local][:, cols], fp_dbm[local][:, cols], heights[local], p_window)
-            est = self._chain(model, floor_id, inputs, raw_ranges=ranges[local][:, cols])
-            rows.put(index[local], est, floor=floor_id, column_ids=floor.anchor_ids, heights=heights[local])
+            rx_f, fp_f, raw_f = rx_dbm[local][:, cols], fp_dbm[local][:, cols], ranges[local][:, cols]
+            for start, stop, sigma in self._range_sigma(model, floor, r_f, rx_f, fp_f, heights[local]):
+                seg = slice(start, stop)
+                inputs = RangeBatch(r_f[seg], rx_f[seg], fp_f[seg], heights[local][seg], p_window[seg], sigma)
+                est = self._chain(model, floor_id, inputs, raw_ranges=raw_f[seg])
+                rows.range_sigma_m[index[local][seg]] = np.nan if sigma is None else sigma
+                rows.put(index[local][seg], est, floor=floor_id, column_ids=floor.anchor_ids,
+                         heights=heights[local][seg])
+
+    def _range_sigma(self, model: SiteModel, floor: FloorModel, ranges_m, rx_dbm, fp_dbm, heights) -> list:
+        """Segments ``(start, stop, sigma_m)`` of the floor's rows: the ranging sigma
+        estimated from the residuals of the floor's earlier redundant fixes, in blocks
+        counted in reports (:meth:`~app.estimation.ranging_noise.RangingNoise.feed`);
+        ``UNKNOWN_SIGMA_M`` (or the setting, if larger) until enough are in; None (the
+        setting) with LOCUS_RANGE_SIGMA_ESTIMATE off."""
+        if not self.settings.range_sigma_estimate:
+            return [(0, ranges_m.shape[0], None)]
+        key = (model.site_id, model.geometry_key(), floor.id)
+        noise = self._noise.get(key)
+        if noise is None:
+            if len(self._noise) > 1024:  # old geometries
+                self._noise.clear()
+            noise = self._noise[key] = RangingNoise()
+        trained = self._trained.get(model.site_id)
+        survey = None if trained is None else trained.info.get("range_residuals", {}).get(floor.id)
+        if survey is not None and noise.prior_of is not trained:
+            noise.prior(survey)
+            noise.prior_of = trained
+        model.ranging_noise[floor.id] = noise  # what GET .../models shows
+        power_nlos, _ = nlos_from_power(rx_dbm, fp_dbm, threshold_db=self.settings.nlos_power_threshold_db)
+        segments = noise.feed(floor.anchor_positions_m, ranges_m, tag_height_m=heights, exclude=power_nlos)
+        # No estimate yet: the noisiest common hardware's sigma, not a guess that may be 4x low.
+        cold = max(self.settings.range_sigma_m, UNKNOWN_SIGMA_M)
+        return [(start, stop, cold if sigma is None else sigma) for start, stop, sigma in segments]
 
     def _heights(self, model: SiteModel, batch: list) -> np.ndarray:
         """(n,) each report's tag height: the deployment's, else LOCUS_DEFAULT_TAG_HEIGHT_M."""
@@ -685,6 +725,8 @@ class MethodEngine:
         distances = np.zeros(row.size)
         heights = np.full(row.size, self.settings.default_tag_height_m)
         range_items = [ranges[j - n_fix] for j in order.tolist() if j >= n_fix] if n_range else []
+        # Range-only updates with the sigma their report was located with (the floor's estimate).
+        sigmas = np.where(np.isfinite(rows.range_sigma_m[row]), rows.range_sigma_m[row], self.settings.range_sigma_m)
         if range_items:
             anchors[is_range] = [model.floors[w[0]].anchor_positions_m[w[1]] for _, _, w in range_items]
             distances[is_range] = [r.distance_m for _, r, _ in range_items]
@@ -694,7 +736,7 @@ class MethodEngine:
         if tracker is None:
             tracker = self._trackers[model.site_id] = PositionTracker(self.settings.tracker)
         update = tracker.update_mixed(track_ids, times[row], is_range, z_m=z, R_m2=R, anchor_positions_m=anchors,
-                                      ranges_m=distances, range_sigma_m=self.settings.range_sigma_m,
+                                      ranges_m=distances, range_sigma_m=sigmas,
                                       tag_height_m=heights)
         for tag_track, i in zip(track_ids, row.tolist()):
             tracks = states[i].tracks

@@ -116,6 +116,8 @@ class SiteCache:
             return None
         out = self.trainer.status(site_id).to_dict(site_id)
         out["site_version"] = model.version
+        # Each floor's ranging sigma as this process's engine estimated it (issue 10 item 2).
+        out["ranging"] = model.ranging_status()
         return out
 
     def wait_trained(self, site_id: str, timeout_s: float | None = None) -> None:

@@ -70,6 +70,13 @@ class SiteModel:
     zone_margin_m: float | None = None
     zone_dwell_s: float | None = None
     trained: object | None = None
+    # Per floor, the ranging noise estimator the engine locating this site keeps
+    # (:class:`app.estimation.ranging_noise.RangingNoise`), published here for the status.
+    ranging_noise: dict = field(default_factory=dict)
+
+    def ranging_status(self) -> dict:
+        """Per floor: the estimated ranging sigma, how many residuals it rests on, its source."""
+        return {floor_id: noise.estimate().to_dict() for floor_id, noise in sorted(self.ranging_noise.items())}
 
     @classmethod
     def from_deployment(cls, doc: Mapping, *, version: int = 1, method: str | None = None,

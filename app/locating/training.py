@@ -85,6 +85,10 @@ def train_site(site: SiteModel, wifi_rows: list[dict], uwb_rows: list[dict], *, 
             if survey.anchor_positions_m.shape[0]:
                 estimators[(name, floor_id)] = build(name, params).fit(survey)
     located = located_ranges(uwb_rows)
+    residuals = survey_range_residuals(site, located, tag_height_m=height,
+                                       threshold_db=getattr(settings, "nlos_power_threshold_db", 4.0))
+    if residuals:
+        info["range_residuals"] = residuals
     svm = fit_window_svm(site, located, tag_height_m=height, info=info)
     trained = TrainedModels(
         site_version=site.version, geometry_key=site.geometry_key(), estimators=estimators, window_svm=svm,
@@ -96,6 +100,52 @@ def train_site(site: SiteModel, wifi_rows: list[dict], uwb_rows: list[dict], *, 
                else survey_tau(site, trained, located, settings))
         trained = TrainedModels(**{**trained.__dict__, "selection_tau": tau})
     return trained
+
+
+def survey_range_residuals(site: SiteModel, located: list[dict], *, tag_height_m: float,
+                           threshold_db: float) -> dict:
+    """Per floor, the located survey's range errors against the true distances, ranges the
+    power rule calls NLOS left out (:func:`app.estimation.ranging_noise.survey_residuals`):
+    the prior of the floor's ranging sigma."""
+    from app.estimation.nlos import nlos_from_power
+    from app.estimation.ranging_noise import survey_residuals
+
+    out = {}
+    for floor_id, floor in site.floors.items():
+        rows = [r for r in located if any(site.anchor_floor.get(x["anchor_id"], ("",))[0] == floor_id
+                                          for x in r["ranges"])]
+        if not rows:
+            continue
+        # One row per ranging round: a range's samples_m where it has them (its distance_m
+        # is then their mean, whose noise is the samples' over sqrt(k)), else its distance.
+        m = len(floor.anchor_ids)
+        ranges_l, rx_l, fp_l, pos_l = [], [], [], []
+        for row in rows:
+            cells = []
+            for r in row["ranges"]:
+                where = site.anchor_floor.get(r["anchor_id"])
+                if where is None or where[0] != floor_id:
+                    continue
+                values = list(r.get("samples_m") or ()) or [r["distance_m"]]
+                cells.append((where[1], values, r.get("rx_power_dbm"), r.get("fp_power_dbm")))
+            for k in range(max((len(c[1]) for c in cells), default=0)):
+                d, a, b = np.full(m, np.nan), np.full(m, np.nan), np.full(m, np.nan)
+                for j, values, rx_dbm, fp_dbm in cells:
+                    if k < len(values):
+                        d[j] = values[k]
+                        a[j] = np.nan if rx_dbm is None else rx_dbm
+                        b[j] = np.nan if fp_dbm is None else fp_dbm
+                ranges_l.append(d), rx_l.append(a), fp_l.append(b)
+                pos_l.append([row["x_m"], row["y_m"], row.get("z_m") or tag_height_m])
+        if not ranges_l:
+            continue
+        ranges, rx, fp = np.array(ranges_l), np.array(rx_l), np.array(fp_l)
+        positions = np.array(pos_l, dtype=float)
+        nlos, _ = nlos_from_power(rx, fp, threshold_db=threshold_db)
+        e = survey_residuals(floor.anchor_positions_m, ranges, positions, exclude=nlos)
+        if e.size:
+            out[floor_id] = e
+    return out
 
 
 def fit_window_svm(site: SiteModel, located: list[dict], *, tag_height_m: float, info: dict):

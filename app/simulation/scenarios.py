@@ -228,6 +228,50 @@ def los_hall() -> dict:
                        zones=zones, rps=rps)
 
 
+def open_hall() -> dict:
+    """Issue 10's LOS case: seed 001's 14 x 9 m hall (its 8 perimeter anchors, RPs, APs and
+    zones) with nothing inside it, so every range is line of sight. Simulated with a
+    ranging noise other than the DW1000's 3.5 cm (``noisy_ranging_channel``)."""
+    doc = los_hall()
+    doc["site"] = {"id": "open-hall", "name": "Open hall (issue 10, LOS)"}
+    doc["floors"][0]["walls"] = _outline(14.0, 9.0)
+    return doc
+
+
+def noisy_ranging_channel(sigma_m: float) -> UwbChannel:
+    """A LOS ranging channel of ``sigma_m`` noise (hardware noisier than a DW1000 in a
+    clean room: 10-20 cm is common), no static bias, no people."""
+    return UwbChannel(los_sigma_m=float(sigma_m))
+
+
+def without_diagnostics(lines: list[dict]) -> list[dict]:
+    """``lines`` with the channel diagnostics (rx / fp power) removed from every range, as
+    hardware that reports none sends them: NLOS is then judged by residuals only."""
+    out = []
+    for line in lines:
+        if "ranges" in line:
+            line = {**line, "ranges": [{k: v for k, v in r.items() if k not in ("rx_power_dbm", "fp_power_dbm")}
+                                       for r in line["ranges"]]}
+        out.append(line)
+    return out
+
+
+def collinear_anchors(spread_m: float = 0.3) -> dict:
+    """Issue 10's mirror case: a 30 x 8 m corridor-like room whose 4 anchors stand almost
+    on one line in plan (y = 4 m, alternately ``spread_m`` / 2 above and below it, 2.5 m
+    high): spread ratio ~0.02, far above the 1e-3 that calls the geometry degenerate, yet
+    a fix has two near-equal minima mirrored across the line."""
+    W, H = 30.0, 8.0
+    walls = _outline(W, H)
+    xs = [2.0, 11.0, 19.0, 28.0]
+    anchors = [_anchor(f"A{i + 1}", i, x, 4.0 + (spread_m / 2 if i % 2 else -spread_m / 2), z=2.5)
+               for i, x in enumerate(xs)]
+    zones = [_zone("south", "South side", _rect(0.0, 0.0, W, 4.0), None),
+             _zone("north", "North side", _rect(0.0, 4.0, W, H), None)]
+    return _deployment("collinear", "Collinear anchors (issue 10, mirror)", width=W, height=H,
+                       floor_name="Corridor", walls=walls, anchors=anchors, aps=[], zones=zones, rps=[])
+
+
 def nlos_lobby() -> dict:
     """Seed 001, 2nd case: a 21 x 15 m lobby, large central stairs (ATM and goods under
     them), two 0.8 x 0.8 m concrete pillars, 8 anchors, 50 RPs at 1.2 m.

@@ -22,7 +22,10 @@ async def site_models(site_id: Annotated[str, Path(pattern=ENTITY_ID_PATTERN, ma
     """``status``: ``training`` (a fit runs; the previous models serve meanwhile), ``ready``,
     ``failed`` (with ``reason``; the previous models, or the survey-free methods, still
     serve) or ``none``; ``fitted_at``, ``survey_lines`` ({"wifi", "uwb"}) and ``methods``
-    of the models that serve; ``version`` being trained, ``serving_version`` trained on."""
+    of the models that serve; ``version`` being trained, ``serving_version`` trained on;
+    ``ranging``: per floor, the ranging sigma this process estimated from the site's own
+    redundant fixes (``sigma_m``, ``n_residuals``, ``source``: ``residuals``, ``survey``
+    (the located survey's range errors, until the fixes' are enough) or null)."""
     status = await run_in_threadpool(services.sites.status, site_id)
     if status is None:
         raise NotFound(f"site {site_id!r} not found")

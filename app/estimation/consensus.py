@@ -104,6 +104,7 @@ def consistent_ranges(
     tag_height_m: float | np.ndarray = 1.0,
     tolerance_m: float = GROSS_RANGE_ERROR_M,
     position_m: np.ndarray | None = None,
+    converged_mask: np.ndarray | None = None,
 ) -> Consensus:
     """The largest subset of each report's ranges that agree on one position.
 
@@ -115,6 +116,8 @@ def consistent_ranges(
     tolerance_m : float > 0, the largest residual of a consistent range (metres).
     position_m : (n, 3) float or None. The full fit of each report where the caller has it
         (NaN rows where it failed); None: fitted here (2D, all ranges).
+    converged_mask : (n,) bool or None (all finite rows), which rows of ``position_m``
+        converged (the others' subsets are scored).
 
     Returns
     -------
@@ -146,10 +149,17 @@ def consistent_ranges(
     if position_m is None:
         full = np.full((n, 3), np.nan)
         sol = fit(judged, valid[judged])
-        full[judged] = np.where((sol.status == SolveStatus.OK)[:, None], sol.position_m, np.nan)
+        converged = np.zeros(n, dtype=bool)
+        converged[judged] = sol.status == SolveStatus.OK
+        full[judged] = np.where(((sol.status == SolveStatus.OK) | (sol.status == SolveStatus.NOT_CONVERGED))[:, None],
+                                sol.position_m, np.nan)
     else:
         full = np.asarray(position_m, dtype=float).reshape(n, 3).copy()
         full[:, 2] = np.where(np.isfinite(full[:, 0]), height, np.nan)
+        converged = np.ones(n, dtype=bool) if converged_mask is None else np.asarray(converged_mask, dtype=bool)
+    # Deletion residuals; a fit that did not converge (pulled by a wild range, or a poor
+    # geometry) has its subsets scored.
+    full[~converged] = np.nan
     res_full = np.abs(range_residuals(anchors, ranges, full)) / (1.0 - _leverage(anchors, full, valid))
     worst = np.max(np.where(valid, np.where(np.isnan(res_full), np.inf, res_full), -np.inf), axis=1)
     bad = judged[~(worst[judged] <= tol)]
@@ -174,7 +184,11 @@ def consistent_ranges(
     mask[np.arange(p)[:, None], triple_cols] = True
     sol = fit(pair_row, mask)
     res = np.abs(range_residuals(anchors, ranges[pair_row], sol.position_m))
-    own_ok = (sol.status == SolveStatus.OK) & np.all(np.where(mask, res, 0.0) <= tol, axis=1)
+    own_small = np.all(np.where(mask, res, 0.0) <= tol, axis=1)
+    own_ok = (sol.status == SolveStatus.OK) & own_small
+    # A triple that did not converge but sits within the tolerance at its last iterate is a
+    # poor geometry (slow, not wrong): it makes the report unjudgeable, not inconsistent.
+    slow = (sol.status == SolveStatus.NOT_CONVERGED) & own_small
     agree = valid[pair_row] & (res <= tol) & own_ok[:, None]
     # Each admissible triple's agreeing ranges refitted together and checked by their
     # deletion residuals (a range a little over the tolerance is absorbed by a fit that
@@ -197,7 +211,13 @@ def consistent_ranges(
     best = order[first]  # one pair per report of ``bad``, in report order
     rows_b = pair_row[best]
     found = own_ok[best]
-    inconsistent[rows_b[~found]] = True
-    used[rows_b[~found]] = False
+    # No admissible triple: inconsistent, unless a triple is merely slow (then the report
+    # is left as it was).
+    unjudged = np.zeros(n, dtype=bool)
+    unjudged[pair_row[slow]] = True
+    judged_bad = rows_b[~found & ~unjudged[rows_b]]
+    inconsistent[judged_bad] = True
+    used[judged_bad] = False
+    searched[rows_b[~found & unjudged[rows_b]]] = False
     used[rows_b[found]] = agree[best[found]]
     return Consensus(used, inconsistent, searched)

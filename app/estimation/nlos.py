@@ -27,6 +27,7 @@ import numpy as np
 from app.estimation.checks import as_anchors, as_ranges, check_positive
 from app.estimation.consensus import consistent_ranges
 from app.estimation.contract import Estimate, RangeBatch
+from app.estimation.mirror import check_mirror
 from app.estimation.trilateration import (
     RangeSolution,
     SolveStatus,
@@ -66,12 +67,15 @@ class UwbFix:
         Ranges judged NLOS (by power where the range has diagnostics, else by residuals).
     los_only : (n,) bool
         True where the solve used LOS ranges only (>= 3 of them).
+    mirror : :class:`app.estimation.mirror.MirrorCheck` or None, the mirror-branch check
+        of the fixes (``solution`` is already its widened one).
     """
 
     solution: RangeSolution
     used_mask: np.ndarray
     nlos_mask: np.ndarray
     los_only: np.ndarray
+    mirror: object | None = None
 
 
 def nlos_from_power(
@@ -321,8 +325,12 @@ def locate_uwb(
         status = solution.status.copy()
         status[consensus.inconsistent] = SolveStatus.INCONSISTENT_RANGES
         solution = replace(solution, status=status)
+    mirror = check_mirror(anchors, solve_with, weights, solution,
+                          tag_height_m=np.broadcast_to(np.asarray(tag_height_m, dtype=float), (n,)),
+                          range_sigma_m=range_sigma_m, loss=loss)
     return UwbFix(
-        solution=solution, used_mask=weights > 0, nlos_mask=nlos | wild, los_only=los_only & ~consensus.inconsistent
+        solution=mirror.solution, used_mask=weights > 0, nlos_mask=nlos | wild,
+        los_only=los_only & ~consensus.inconsistent, mirror=mirror,
     )
 
 
@@ -400,4 +408,5 @@ class ScreenedUwb(_RangingMethod):
                              fallback_weights=np.where(np.isfinite(p_nlos), weights, 1.0), **common)
         weak = "lss" if self.rule_only else "uwb_nlos"
         labels = np.where(fix.los_only, "uwb", weak).astype(object)
-        return estimate_from_solution(fix.solution, fix.used_mask, fix.nlos_mask, labels, los_only=fix.los_only)
+        return estimate_from_solution(fix.solution, fix.used_mask, fix.nlos_mask, labels, los_only=fix.los_only,
+                                      extra_quality=fix.mirror.quality())

@@ -123,6 +123,9 @@ class TrackUpdate:
         range collected while the track is not initialised).
     mahalanobis : (n,) float, ``d2 = y^T S^-1 y`` of the innovation; NaN where there was
         none (a track's first measurement, a restart, out of order, not initialised).
+    branch : (n,) int8, for a fix given with a mirror branch (``update_mixed``'s
+        ``alternative_z_m``): 1 the track chose the fix's own branch, 2 the other, 0 it did
+        not choose (no alternative, no running track, or no decisive difference).
     """
 
     position_m: np.ndarray
@@ -130,10 +133,15 @@ class TrackUpdate:
     velocity_mps: np.ndarray
     accepted: np.ndarray
     mahalanobis: np.ndarray
+    branch: np.ndarray | None = None
 
 
 # --------------------------------------------------------------------------- model
 
+
+#: A running track chooses an ambiguous fix's branch when one branch's innovation d2 is
+#: below the other's by this much (a likelihood ratio of e^4.5 = 90 to 1).
+BRANCH_CHI2 = 9.0
 
 # Internal state [x, y, vx, vy, b]: the CV state and the range offset (module doc).
 _N = 5
@@ -367,10 +375,19 @@ class PositionTracker:
         ranges_m: np.ndarray,
         range_sigma_m: np.ndarray | float,
         tag_height_m: float | np.ndarray = 1.0,
+        alternative_z_m: np.ndarray | None = None,
+        branch_R_m2: np.ndarray | None = None,
     ) -> TrackUpdate:
         """One time-ordered stream mixing position fixes and single ranges: each track's
         inputs are applied in time order whatever their kind (inputs of equal time in input
         order), as :meth:`update` and :meth:`update_range` one input at a time would.
+
+        Mirror branches (:mod:`app.estimation.mirror`): ``alternative_z_m`` (n, 2) the other
+        branch of an ambiguous fix (NaN rows: none) and ``branch_R_m2`` (n, 2, 2) each
+        branch's own covariance (R being the widened one that covers both). A running track
+        takes the branch its prediction agrees with, ``d2 = y^T (H P H^T + R_b)^-1 y``
+        smaller by ``BRANCH_CHI2``, with the branch's own covariance; otherwise the fix as
+        given, with R.
 
         is_range : (n,) bool, which inputs are ranges. Fix rows of ``z_m`` (n, 2) and
         ``R_m2`` (n, 2, 2) and range rows of ``anchor_positions_m`` (n, 3), ``ranges_m``
@@ -396,17 +413,50 @@ class PositionTracker:
             raise ValueError(f"Expected non-negative ranges_m, got minimum {d.min()}")
         sig = _as_per_input(np.where(kind, range_sigma_m, 1.0), n, "range_sigma_m", positive=True)
         h = _as_per_input(tag_height_m, n, "tag_height_m", positive=False)
+        alt = np.full((n, 2), np.nan) if alternative_z_m is None else np.asarray(alternative_z_m, dtype=float)
+        Rb = Rf.copy() if branch_R_m2 is None else np.asarray(branch_R_m2, dtype=float)
+        if alt.shape != (n, 2) or Rb.shape != (n, 2, 2):
+            raise ValueError(f"Expected alternative_z_m of shape ({n}, 2) and branch_R_m2 of shape ({n}, 2, 2)")
+        has_alt = np.isfinite(alt).all(axis=1) & ~kind & np.isfinite(Rb).all(axis=(1, 2))
         slots = self._slots_for(ids)
         out = _Output(n)
         for idx in _order_rounds(slots, t):
             ranged = kind[idx]
             if (~ranged).any():
                 fix = idx[~ranged]
+                if has_alt[fix].any():
+                    self._choose_branch(fix[has_alt[fix]], slots, t, zf, Rf, alt, Rb, out)
                 self._fix_round(fix, slots[fix], t[fix], zf[fix], Rf[fix], out)
             if ranged.any():
                 rng = idx[ranged]
                 self._range_round(rng, slots[rng], t, a, d, sig, h, out)
         return out.result()
+
+    def _choose_branch(self, idx, slots, t, zf, Rf, alt, Rb, out) -> None:
+        """Where a running track's prediction decides between an ambiguous fix's branches,
+        put the chosen branch and its own covariance in ``zf``, ``Rf`` (in place)."""
+        s = slots[idx]
+        dt = t[idx] - self._t[s]
+        running = (self._status[s] == _TRACKING) & (dt >= 0) & (dt <= self.settings.max_gap_s)
+        if not running.any():
+            return
+        idx, s, dt = idx[running], s[running], dt[running]
+        x, P = _predict(self._x[s], self._P[s], dt, self.settings)
+        S = P[:, :2, :2] + Rb[idx]
+        S_inv = np.linalg.inv(S)
+
+        def d2(z):
+            y = z - x[:, :2]
+            return np.einsum("mi,mij,mj->m", y, S_inv, y)
+
+        own, other = d2(zf[idx]), d2(alt[idx])
+        keep = own + BRANCH_CHI2 < other
+        swap = other + BRANCH_CHI2 < own
+        zf[idx[swap]] = alt[idx[swap]]
+        decided = keep | swap
+        Rf[idx[decided]] = Rb[idx[decided]]
+        out.branch[idx[keep]] = 1
+        out.branch[idx[swap]] = 2
 
     def _fix_round(self, idx, s, ti, zi, Ri, out) -> None:
         """One round of fixes (distinct tracks)."""
@@ -609,6 +659,7 @@ class _Output:
         self.velocity = np.full((n, 2), np.nan)
         self.accepted = np.zeros(n, dtype=bool)
         self.mahalanobis = np.full(n, np.nan)
+        self.branch = np.zeros(n, dtype=np.int8)
 
     def fill(self, idx, x, P) -> None:
         self.position[idx] = x[:, :2]
@@ -617,4 +668,4 @@ class _Output:
 
     def result(self) -> TrackUpdate:
         return TrackUpdate(self.position, self.covariance, self.velocity, self.accepted,
-                           self.mahalanobis)
+                           self.mahalanobis, self.branch)

@@ -994,7 +994,8 @@ def weighted_centroid(
 
 
 def estimate_from_solution(sol: RangeSolution, used_mask: np.ndarray, nlos_mask: np.ndarray, labels,
-                           *, los_only: np.ndarray | None = None, quality: dict | None = None) -> Estimate:
+                           *, los_only: np.ndarray | None = None, quality: dict | None = None,
+                           extra_quality: dict | None = None) -> Estimate:
     """A :class:`RangeSolution` in the core's one result shape (NOT_CONVERGED rows fail)."""
     ok = sol.status == SolveStatus.OK
     position = np.where(ok[:, None], sol.position_m, np.nan)
@@ -1005,7 +1006,8 @@ def estimate_from_solution(sol: RangeSolution, used_mask: np.ndarray, nlos_mask:
         method=np.broadcast_to(np.asarray(labels, dtype=object), (n,)).copy(),
         used_mask=used_mask & ok[:, None], nlos_mask=nlos_mask & ok[:, None],
         los_only=np.zeros(n, dtype=bool) if los_only is None else los_only & ok,
-        quality={"gdop": sol.gdop, "residual_rms_m": sol.residual_rms_m} if quality is None else quality,
+        quality={**({"gdop": sol.gdop, "residual_rms_m": sol.residual_rms_m} if quality is None else quality),
+                 **(extra_quality or {})},
     )
 
 
@@ -1045,15 +1047,19 @@ class RangeLeastSquares(_RangingMethod):
 
     def predict(self, batch: RangeBatch) -> Estimate:
         from app.estimation.consensus import consistent_ranges
+        from app.estimation.mirror import check_mirror
 
         anchors = self._anchors(batch)
         sigma = batch.sigma_or(self.range_sigma_m)
         sol = solve_ranges(anchors, batch.ranges_m, tag_height_m=batch.tag_height_m, range_sigma_m=sigma)
         valid = np.isfinite(batch.ranges_m)
         consensus = consistent_ranges(anchors, batch.ranges_m, tag_height_m=batch.tag_height_m,
-                                      position_m=np.where(sol.ok[:, None], sol.position_m, np.nan))
+                                      position_m=sol.position_m, converged_mask=sol.ok)
         sol, used = _resolve_on_consensus(anchors, batch, sol, consensus, sigma)
-        return estimate_from_solution(sol, used, np.zeros_like(valid), "lss")
+        mirror = check_mirror(anchors, batch.ranges_m, used.astype(float), sol, tag_height_m=batch.tag_height_m,
+                              range_sigma_m=sigma)
+        return estimate_from_solution(mirror.solution, used, np.zeros_like(valid), "lss",
+                                      extra_quality=mirror.quality())
 
 
 def _resolve_on_consensus(anchors, batch: RangeBatch, sol: RangeSolution, consensus, sigma: float):

@@ -735,9 +735,19 @@ class MethodEngine:
         tracker = self._trackers.get(model.site_id)
         if tracker is None:
             tracker = self._trackers[model.site_id] = PositionTracker(self.settings.tracker)
+        # Ambiguous fixes (anchors nearly on a line, app.estimation.mirror): both branches,
+        # for the track to take the one it agrees with.
+        alternative = np.full((row.size, 2), np.nan)
+        branch_R = R.copy()
+        if "mirror_x_m" in rows.quality and "branch_accuracy_m" in rows.quality:
+            other = np.column_stack([rows.quality["mirror_x_m"][row], rows.quality["mirror_y_m"][row]])
+            own = rows.quality["branch_accuracy_m"][row].astype(float)
+            has = ~is_range & np.isfinite(other).all(axis=1) & np.isfinite(own)
+            alternative[has] = other[has]
+            branch_R[has] = (0.5 * own[has] ** 2 + 1e-6)[:, None, None] * np.eye(2)
         update = tracker.update_mixed(track_ids, times[row], is_range, z_m=z, R_m2=R, anchor_positions_m=anchors,
                                       ranges_m=distances, range_sigma_m=sigmas,
-                                      tag_height_m=heights)
+                                      tag_height_m=heights, alternative_z_m=alternative, branch_R_m2=branch_R)
         for tag_track, i in zip(track_ids, row.tolist()):
             tracks = states[i].tracks
             if tag_track not in tracks:
@@ -750,6 +760,12 @@ class MethodEngine:
         # Kolakowski epochs the filter's alone covered 1% of the errors).
         f = np.flatnonzero(~is_range & finite)
         i = row[f]
+        # A branch the track chose claims that branch's own covariance, not the widened one.
+        chosen = update.branch[f] > 0
+        if chosen.any():
+            rows.P[i[chosen]] = branch_R[f[chosen]]
+            resolved = rows.column("mirror_branch", object)
+            resolved[i[chosen]] = np.where(update.branch[f[chosen]] == 1, "own", "other")
         P_filter = update.covariance_m2[f]
         keep_fix = np.trace(rows.P[i], axis1=1, axis2=2) > np.trace(P_filter, axis1=1, axis2=2)
         rows.xy[i] = update.position_m[f]

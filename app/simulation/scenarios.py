@@ -256,10 +256,10 @@ def without_diagnostics(lines: list[dict]) -> list[dict]:
     return out
 
 
-def collinear_anchors(spread_m: float = 0.3) -> dict:
+def collinear_anchors(spread_m: float = 0.5) -> dict:
     """Issue 10's mirror case: a 30 x 8 m corridor-like room whose 4 anchors stand almost
     on one line in plan (y = 4 m, alternately ``spread_m`` / 2 above and below it, 2.5 m
-    high): spread ratio ~0.02, far above the 1e-3 that calls the geometry degenerate, yet
+    high): spread ratio ~0.026, far above the 1e-3 that calls the geometry degenerate, yet
     a fix has two near-equal minima mirrored across the line."""
     W, H = 30.0, 8.0
     walls = _outline(W, H)

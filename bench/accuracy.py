@@ -10,7 +10,9 @@ through ``app.evaluation.runner.evaluate`` — the validation and engine the ser
   hall and the NLOS lobby (30 fixes per reference point; mean / variance / worst of the
   per-point mean errors), plus ``auto``;
 - seed 003 Tables I and II: LLSE, FPE and WCE in the 100 x 100 m area, LOS and NLOS, plus ``auto``;
-- real data: UJIIndoorLoc validation, Kolakowski 2018 epochs, the libRSF labyrinth run.
+- real data: UJIIndoorLoc validation, Kolakowski 2018 epochs, the libRSF labyrinth run;
+- issue 10's cases (``--only issue10``): a wild range among four good ones, 10-20 cm LOS
+  noise without diagnostics, anchors nearly on one line in plan.
 
 Prints one JSON object (``--json``) or Markdown tables (``--markdown``, what the README shows).
 
@@ -223,6 +225,118 @@ def real(quick: bool, rp_classifiers: bool = False) -> dict:
     return out
 
 
+def _wild_lines(lines: list[dict], rng: np.random.Generator, *, keep: int = 5) -> list[dict]:
+    """Each uwb line cut to ``keep`` ranges, one of them made wild: 60-280 m long (the
+    ingestion refuses ranges over LOCUS_MAX_DISTANCE_M, 300 m)."""
+    out = []
+    for line in lines:
+        ranges = [dict(r) for r in line["ranges"]][:keep]
+        if len(ranges) >= 4:
+            j = int(rng.integers(len(ranges)))
+            ranges[j]["distance_m"] = round(float(rng.uniform(60, 280)), 4)
+        out.append({**line, "ranges": ranges})
+    return out
+
+
+def _settings(**kw):
+    from app.config import Settings
+
+    known = {k: v for k, v in kw.items() if k in Settings.model_fields}  # runs on older trees too
+    return Settings(database_url="sqlite://", **known)
+
+
+def _row(s: dict) -> dict:
+    return {k: s.get(k) for k in ("n", "n_fixed", "mde_m", "rmse_m", "p95_m", "max_m", "accuracy_coverage")}
+
+
+def issue10(quick: bool) -> dict:
+    """Issue 10's simulated cases: (1) a wild range among four good ones, (2) LOS ranging
+    noise of 10-20 cm on hardware without channel diagnostics, the 5 cm default left alone,
+    (3) anchors nearly on one line in plan (spread ratio 0.026), 10 cm noise."""
+    from app.estimation.trilateration import crlb_rmse_2d
+
+    n_points = 150 if quick else 300
+    out: dict = {}
+    hall = scenarios.open_hall()
+    test = scenarios.test_lines(hall, rng=np.random.default_rng(41), n_points=n_points, wifi=False)
+    wild = _wild_lines(test, np.random.default_rng(42))
+    out["wild_range"] = {m: _row(evaluate(hall, [], wild, method=m, settings=_settings()).summary)
+                         for m in ("uwb", "lss", "llse", "auto")}
+    noise = {}
+    anchors = np.array([[a["x_m"], a["y_m"], a["z_m"]] for a in hall["anchors"]])
+    for sigma in (0.10, 0.20) if quick else (0.10, 0.15, 0.20):
+        lines = scenarios.without_diagnostics(scenarios.test_lines(
+            hall, rng=np.random.default_rng(31), n_points=n_points, wifi=False,
+            channel=scenarios.noisy_ranging_channel(sigma)))
+        truth = np.array([[l["truth"]["x_m"], l["truth"]["y_m"], 1.0] for l in lines])
+        row = {"crlb_rmse_m": round(float(np.sqrt(np.mean(crlb_rmse_2d(anchors, truth, range_sigma_m=sigma) ** 2))), 4)}
+        for estimate in (False, True):
+            for m in ("uwb", "lss", "llse"):
+                row[f"{m}{'' if estimate else '_fixed_sigma'}"] = _row(evaluate(
+                    hall, [], lines, method=m, settings=_settings(range_sigma_estimate=estimate)).summary)
+        noise[f"{sigma:g}"] = row
+    out["ranging_noise"] = noise
+    line_doc = scenarios.collinear_anchors()
+    channel = scenarios.noisy_ranging_channel(0.10)
+    lines = scenarios.test_lines(line_doc, rng=np.random.default_rng(51), n_points=n_points, wifi=False,
+                                 channel=channel)
+    mirror = {}
+    for m in ("uwb", "lss", "llse"):
+        r = evaluate(line_doc, [], lines, method=m, settings=_settings())
+        e = r.errors_m
+        claimed = np.array([np.nan if f is None or f.accuracy_m is None else f.accuracy_m for f in r.fixes])
+        far = np.isfinite(e) & (e > 1.0)
+        mirror[m] = {**_row(r.summary), "far_share": round(float(far.mean()), 4),
+                     "far_covered": round(float(np.mean(e[far] <= claimed[far])), 4) if far.any() else None}
+    walk = []
+    rng = np.random.default_rng(52)
+    xyz = np.array([[a["x_m"], a["y_m"], a["z_m"]] for a in line_doc["anchors"]])
+    t = np.arange(0.0, 24.0, 0.2)
+    for k, y in enumerate((5.2, 2.8, 5.5, 6.5)):  # walks at 1 m/s parallel to the line
+        truth = np.column_stack([3.0 + t, np.full(t.size, y), np.ones(t.size)])
+        obs = channel.simulate(truth, xyz, rng=rng)
+        for i, ti in enumerate(t):
+            ranges = [{"anchor_id": a["id"], "distance_m": round(float(obs.ranges_m[i, j]), 4)}
+                      for j, a in enumerate(line_doc["anchors"]) if np.isfinite(obs.ranges_m[i, j])]
+            walk.append({"kind": "uwb", "tag_id": f"w{k}", "site_id": line_doc["site"]["id"],
+                         "timestamp": round(1765704000.0 + float(ti), 3), "ranges": ranges,
+                         "truth": {"x_m": float(truth[i, 0]), "y_m": y, "floor": "f0"}})
+    walk.sort(key=lambda line: line["timestamp"])
+    for m in ("uwb", "auto"):
+        r = evaluate(line_doc, [], walk, method=m, settings=_settings())
+        wrong = [f is not None and np.sign(f.y_m - 4.0) != np.sign(t_["y_m"] - 4.0) for f, t_ in zip(r.fixes, r.truths)]
+        mirror[f"walk_{m}"] = {**_row(r.summary), "wrong_side_share": round(float(np.mean(wrong)), 4)}
+    out["mirror"] = mirror
+    return out
+
+
+def markdown_issue10(part: dict) -> str:
+    """Issue 10's cases as the README's tables (Locus now; the "before" columns there are
+    this function's output on the tree before issue 10)."""
+    def cells(v):
+        return f"{v['n_fixed']}/{v['n']} | {v['mde_m']} | {v['p95_m']} | {v['max_m']} | {v['accuracy_coverage']}"
+
+    lines = ["### Issue 10 (1): one wild range (60-280 m) among four good ones, LOS hall, 5 ranges a report", "",
+             "| method | fixed | mean (m) | p95 (m) | worst (m) | in accuracy_m |", "|---|---|---|---|---|---|"]
+    lines += [f"| {m} | {cells(v)} |" for m, v in part["wild_range"].items()]
+    lines += ["", "### Issue 10 (2): LOS noise without diagnostics, LOCUS_RANGE_SIGMA_M left at 5 cm", "",
+              "| noise | CRLB RMSE (m) | method | mean (m) | RMSE (m) | in accuracy_m | fixed 5 cm: mean / RMSE / in accuracy_m |",
+              "|---|---|---|---|---|---|---|"]
+    for sigma, row in part["ranging_noise"].items():
+        for m in ("uwb", "lss", "llse"):
+            v, f = row[m], row[f"{m}_fixed_sigma"]
+            lines.append(f"| {sigma} m | {row['crlb_rmse_m']} | {m} | {v['mde_m']} | {v['rmse_m']} | "
+                         f"{v['accuracy_coverage']} | {f['mde_m']} / {f['rmse_m']} / {f['accuracy_coverage']} |")
+    lines += ["", "### Issue 10 (3): 4 anchors nearly on one line (spread ratio 0.026), 10 cm noise", "",
+              "| case | method | fixed | mean (m) | p95 (m) | worst (m) | in accuracy_m | > 1 m off | of those in accuracy_m | wrong side |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for m, v in part["mirror"].items():
+        case = "walks along the line" if m.startswith("walk_") else "random points"
+        lines.append(f"| {case} | {m.removeprefix('walk_')} | {cells(v)} | {v.get('far_share', '-')} | "
+                     f"{v.get('far_covered', '-')} | {v.get('wrong_side_share', '-')} |")
+    return "\n".join(lines)
+
+
 def markdown(result: dict) -> str:
     lines = ["### LOS, 8 anchors, sigma 3.5 cm: RMSE against the Cramer-Rao bound", "",
              "| position | RMSE (m) | CRLB (m) | ratio |", "|---|---|---|---|"]
@@ -272,17 +386,19 @@ def main() -> None:
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--markdown", action="store_true")
     parser.add_argument("--quick", action="store_true", help="fewer densities and test points")
-    parser.add_argument("--only", choices=["crlb", "seed000", "seed001", "seed003", "real"], action="append")
+    parser.add_argument("--only", choices=["crlb", "seed000", "seed001", "seed003", "real", "issue10"], action="append")
     parser.add_argument("--rp-classifiers", action="store_true",
                         help=f"also run {', '.join(RP_CLASSIFIER_METHODS)} on UJIIndoorLoc (slow)")
     args = parser.parse_args()
     started = time.monotonic()
     parts = {"crlb": crlb, "seed000": seed000, "seed001": seed001, "seed003": seed003,
-             "real": lambda quick: real(quick, args.rp_classifiers)}
+             "real": lambda quick: real(quick, args.rp_classifiers), "issue10": issue10}
     result = {name: fn(args.quick) for name, fn in parts.items() if not args.only or name in args.only}
     result["seconds"] = round(time.monotonic() - started, 1)
-    if args.markdown and not args.only:
-        print(markdown(result))
+    if args.markdown and args.only == ["issue10"]:
+        print(markdown_issue10(result["issue10"]))
+    elif args.markdown and not args.only:
+        print(markdown(result) + "\n\n" + markdown_issue10(result["issue10"]))
     else:
         print(json.dumps(result, indent=None if args.json else 2))
 

@@ -1,0 +1,27 @@
+"""bench/accuracy.py's issue 10 part runs and says what the README's rows say."""
+
+import importlib.util
+from pathlib import Path
+
+BENCH = Path(__file__).resolve().parents[2] / "bench" / "accuracy.py"
+
+
+def test_issue10_cases_reproduce_the_readme_claims():
+    spec = importlib.util.spec_from_file_location("bench_accuracy", BENCH)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    out = bench.issue10(quick=True)
+    for m in ("uwb", "lss", "llse", "auto"):
+        wild = out["wild_range"][m]
+        assert wild["n_fixed"] >= 0.98 * wild["n"] and wild["max_m"] < 0.5, (m, wild)
+    for sigma, row in out["ranging_noise"].items():
+        assert row["uwb"]["mde_m"] <= 1.01 * row["lss"]["mde_m"], sigma
+        assert row["uwb_fixed_sigma"]["mde_m"] > row["lss_fixed_sigma"]["mde_m"], sigma
+        for m in ("uwb", "lss", "llse"):
+            # 0.67-0.73 on the full 300 points; on the quick 150 the first few fixes (the
+            # 0.2 m cold start, before the first block of residuals) weigh twice as much.
+            assert 0.55 <= row[m]["accuracy_coverage"] <= 0.8, (sigma, m)
+    mirror = out["mirror"]
+    assert mirror["uwb"]["far_covered"] >= 0.7
+    assert mirror["walk_auto"]["wrong_side_share"] < 0.3 * mirror["walk_uwb"]["wrong_side_share"]
+    assert "Issue 10 (3)" in bench.markdown_issue10(out)

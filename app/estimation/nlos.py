@@ -230,11 +230,15 @@ def locate_uwb(
 ) -> UwbFix:
     """The v1 UWB pipeline: NLOS screen, then Filtered_LSS (seed 001) with a fallback.
 
+    0. Wild ranges: ranges outside the report's consistent subset
+       (:func:`app.estimation.consensus.consistent_ranges`) are dropped and reported NLOS;
+       a report with no consistent subset gets INCONSISTENT_RANGES.
     1. NLOS screen: ``nlos_from_power`` where a range has diagnostics; for the other ranges,
        ``nlos_from_residuals`` on the ranges not already judged NLOS by power.
     2. Where >= 3 LOS ranges remain: trilateration on them only (``los_only``).
        Otherwise: trilateration on all ranges, NLOS ones with weight ``nlos_weight``.
     One batched ``solve_ranges`` call serves both cases.
+    3. The mirror check of fixes from nearly collinear anchors (:mod:`app.estimation.mirror`).
 
     Parameters
     ----------

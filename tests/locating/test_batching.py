@@ -154,6 +154,9 @@ def test_locus_eval_and_a_live_server_give_the_same_fixes(live_server, client, s
     assert status["survey_lines"]["uwb"] + status["survey_lines"]["wifi"] == len(train)
     post_in_time_order(client, lines, np.random.default_rng(6))
     drain(live_server)
+    # The floor's ranging sigma, estimated from the walk's redundant fixes (issue 10 item 2).
+    ranging = client.get(f"/api/v1/sites/{site_id}/models").json()["ranging"]
+    assert ranging["f0"]["source"] == "residuals" and 0.01 <= ranging["f0"]["sigma_m"] < 0.2, ranging
     served = {}
     for tag in sorted({line["tag_id"] for line in lines}):
         page = client.get("/api/v1/positions", params={"tag_id": tag, "limit": 10_000}).json()["positions"]

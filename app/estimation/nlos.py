@@ -19,13 +19,15 @@ remain, otherwise all ranges with the NLOS ones down-weighted.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
 
 from app.estimation.checks import as_anchors, as_ranges, check_positive
+from app.estimation.consensus import consistent_ranges
 from app.estimation.contract import Estimate, RangeBatch
+from app.estimation.mirror import check_mirror
 from app.estimation.trilateration import (
     RangeSolution,
     SolveStatus,
@@ -65,12 +67,15 @@ class UwbFix:
         Ranges judged NLOS (by power where the range has diagnostics, else by residuals).
     los_only : (n,) bool
         True where the solve used LOS ranges only (>= 3 of them).
+    mirror : :class:`app.estimation.mirror.MirrorCheck` or None, the mirror-branch check
+        of the fixes (``solution`` is already its widened one).
     """
 
     solution: RangeSolution
     used_mask: np.ndarray
     nlos_mask: np.ndarray
     los_only: np.ndarray
+    mirror: object | None = None
 
 
 def nlos_from_power(
@@ -225,11 +230,15 @@ def locate_uwb(
 ) -> UwbFix:
     """The v1 UWB pipeline: NLOS screen, then Filtered_LSS (seed 001) with a fallback.
 
+    0. Wild ranges: ranges outside the report's consistent subset
+       (:func:`app.estimation.consensus.consistent_ranges`) are dropped and reported NLOS;
+       a report with no consistent subset gets INCONSISTENT_RANGES.
     1. NLOS screen: ``nlos_from_power`` where a range has diagnostics; for the other ranges,
        ``nlos_from_residuals`` on the ranges not already judged NLOS by power.
     2. Where >= 3 LOS ranges remain: trilateration on them only (``los_only``).
        Otherwise: trilateration on all ranges, NLOS ones with weight ``nlos_weight``.
     One batched ``solve_ranges`` call serves both cases.
+    3. The mirror check of fixes from nearly collinear anchors (:mod:`app.estimation.mirror`).
 
     Parameters
     ----------
@@ -281,6 +290,16 @@ def locate_uwb(
     has_diag &= valid
     power_nlos &= valid
 
+    # Wild ranges first (app.estimation.consensus): a range tens of metres off is no NLOS
+    # excess to down-weight, and a fit pulled by it leaves the residual screen nothing to
+    # start from. Ranges outside the consistent subset are dropped (and reported NLOS).
+    consensus = consistent_ranges(anchors, ranges, tag_height_m=tag_height_m)
+    wild = valid & ~consensus.used_mask
+    valid = valid & consensus.used_mask
+    ranges = np.where(valid, ranges, np.nan)
+    has_diag &= valid
+    power_nlos &= valid
+
     nlos = power_nlos.copy()
     need = np.flatnonzero((valid & ~has_diag).any(axis=1))
     if need.size:
@@ -306,8 +325,16 @@ def locate_uwb(
         anchors, solve_with, weights=weights, tag_height_m=tag_height_m, dimension=dimension,
         range_sigma_m=range_sigma_m, loss=loss,
     )
+    if consensus.inconsistent.any():
+        status = solution.status.copy()
+        status[consensus.inconsistent] = SolveStatus.INCONSISTENT_RANGES
+        solution = replace(solution, status=status)
+    mirror = check_mirror(anchors, solve_with, weights, solution,
+                          tag_height_m=np.broadcast_to(np.asarray(tag_height_m, dtype=float), (n,)),
+                          range_sigma_m=range_sigma_m, loss=loss)
     return UwbFix(
-        solution=solution, used_mask=weights > 0, nlos_mask=nlos, los_only=los_only
+        solution=mirror.solution, used_mask=weights > 0, nlos_mask=nlos | wild,
+        los_only=los_only & ~consensus.inconsistent, mirror=mirror,
     )
 
 
@@ -365,7 +392,8 @@ class ScreenedUwb(_RangingMethod):
         ranges, rx, fp = batch.ranges_m, batch.rx_power_dbm, batch.fp_power_dbm
         window = batch.nlos_probability if np.isfinite(batch.nlos_probability).any() else None
         common = dict(rx_power_dbm=rx, fp_power_dbm=fp, tag_height_m=batch.tag_height_m,
-                      range_sigma_m=self.range_sigma_m, power_threshold_db=self.nlos_power_threshold_db)
+                      range_sigma_m=batch.sigma_or(self.range_sigma_m),
+                      power_threshold_db=self.nlos_power_threshold_db)
         if self.rule_only:
             fix = locate_uwb(anchors, ranges, nlos_weight=1.0, nlos_probability=window, **common)
         elif self.nlos_classifier != "diagnostics":
@@ -384,4 +412,5 @@ class ScreenedUwb(_RangingMethod):
                              fallback_weights=np.where(np.isfinite(p_nlos), weights, 1.0), **common)
         weak = "lss" if self.rule_only else "uwb_nlos"
         labels = np.where(fix.los_only, "uwb", weak).astype(object)
-        return estimate_from_solution(fix.solution, fix.used_mask, fix.nlos_mask, labels, los_only=fix.los_only)
+        return estimate_from_solution(fix.solution, fix.used_mask, fix.nlos_mask, labels, los_only=fix.los_only,
+                                      extra_quality=fix.mirror.quality())

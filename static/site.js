@@ -233,6 +233,16 @@ async function refreshEfficacy() {
     ["accuracy per reference point (mean)", figures.rp_accuracy.mean ?? "–"],
     ...figures.zone_identification.map((c) => [`zone identification at ${c.density_per_m2}/m²`, c.accuracy]),
   ];
+  const pct = (v) => (v == null ? null : `${Math.round(v * 1000) / 10} %`);
+  const metres = (v) => (v == null ? null : `${v} m`);
+  $("method-rows").replaceChildren(...(figures.methods || []).map((m) => {
+    const tr = document.createElement("tr");
+    tr.dataset.method = m.method;
+    tr.append(cell(m.method), cell(m.tested_on === "wifi" ? "WiFi scans" : "labelled UWB"), cell(`${m.n_fixed}/${m.n}`),
+      cell(metres(m.mean_error_m)), cell(metres(m.median_error_m)), cell(metres(m.p90_error_m)),
+      cell(pct(m.floor_hit_rate)), cell(pct(m.accuracy_coverage)));
+    return tr;
+  }));
   $("accuracy-rows").replaceChildren(...rows.map(([k, v]) => {
     const tr = document.createElement("tr"); tr.append(cell(k), cell(String(v))); return tr;
   }));

@@ -6,7 +6,8 @@ reads them), four figures an integrator checks before going live:
 - **hold-out accuracy**: a fifth of the surveyed WiFi positions (whole positions, so no
   near-duplicate scan of a test point is trained on) is kept out, the site's WiFi method is
   fitted on the rest and replayed on them through :func:`app.evaluation.runner.evaluate`,
-  the same pipeline ``locus eval`` and the server run;
+  the same pipeline ``locus eval`` and the server run; and per method (:func:`method_holdout`),
+  WiFi methods on the WiFi scans and UWB methods on the labelled UWB fingerprints;
 - **accuracy per reference point**, seed 001 eq. 1 (of the scans classified as RP r, the
   fraction taken at r; out-of-fold, never the training accuracy), with a kNN RP classifier;
 - **zone identification against fingerprint density** (seed 000 Fig. 7): a fifth of each
@@ -74,6 +75,50 @@ def wifi_holdout(doc: dict, wifi_rows: list[dict], *, settings, method: str = "w
             "n_fixed": s["n_fixed"], "mean_error_m": s["mde_m"], "median_error_m": _round(np.median(errors)),
             "p90_error_m": _round(np.percentile(errors, 90)), "rmse_m": s["rmse_m"],
             "floor_hit_rate": s.get("floor_hit_rate"), "errors_m": [round(float(e), 3) for e in np.sort(errors)]}
+
+
+#: Methods compared in the per-method hold-out, by the survey lines they are tested on.
+WIFI_METHODS = ("wifi",)
+UWB_METHODS = ("lss", "uwb", "auto")
+
+
+def method_holdout(doc: dict, wifi_rows: list[dict], uwb_rows: list[dict], *, settings, seed: int = 0) -> list[dict]:
+    """Per method, the accuracy on a held-out fifth of the surveyed positions: WiFi methods on
+    the WiFi scans, UWB methods on the labelled UWB fingerprints (``ranges`` at a known point),
+    each replayed as test lines through :func:`app.evaluation.runner.evaluate` with the rest of
+    the survey as its training file."""
+    from app.evaluation.runner import evaluate
+    from app.survey.formats import uwb_line, wifi_line
+
+    out = []
+    labelled = [r for r in uwb_rows if r.get("ranges") and r.get("x_m") is not None and r.get("y_m") is not None]
+    floor_of_zone = {z["id"]: z["floor"] for z in doc.get("zones", [])}
+    cases = [("wifi", wifi_rows, WIFI_METHODS), ("uwb", labelled, UWB_METHODS)]
+    for kind, rows, methods in cases:
+        keys = [_position_key({"floor": r.get("floor") or floor_of_zone.get(r.get("zone"), ""), **r}) for r in rows]
+        if len(set(keys)) < MIN_POSITIONS:
+            continue
+        held = holdout_split(keys, seed=seed)
+        out_ids = {id(r) for r, h in zip(rows, held) if h}
+        train = [wifi_line(r) for r in wifi_rows if id(r) not in out_ids] + \
+                [uwb_line(r) for r in uwb_rows if id(r) not in out_ids]
+        if kind == "wifi":
+            test = [{"kind": "wifi", "tag_id": f"holdout-{i}", "timestamp": 1_000_000_000.0 + i, "rss": r["rss"],
+                     "truth": {"x_m": r["x_m"], "y_m": r["y_m"], "floor": r["floor"]}}
+                    for i, (r, h) in enumerate(zip(rows, held)) if h]
+        else:
+            test = [{"kind": "uwb", "tag_id": f"holdout-{i}", "timestamp": 1_000_000_000.0 + i,
+                     "ranges": r["ranges"], "truth": {"x_m": r["x_m"], "y_m": r["y_m"]}}
+                    for i, (r, h) in enumerate(zip(rows, held)) if h]
+        for method in methods:
+            result = evaluate(doc, train, test, method=method, settings=settings)
+            errors = result.errors_m[np.isfinite(result.errors_m)]
+            s = result.summary
+            out.append({"method": method, "tested_on": kind, "n": len(test), "n_fixed": s["n_fixed"],
+                        "mean_error_m": s["mde_m"], "median_error_m": _round(np.median(errors)) if errors.size else None,
+                        "p90_error_m": _round(np.percentile(errors, 90)) if errors.size else None,
+                        "floor_hit_rate": s.get("floor_hit_rate"), "accuracy_coverage": s.get("accuracy_coverage")})
+    return out
 
 
 def rp_accuracy(site: SiteModel, wifi_rows: list[dict], *, tag_height_m: float) -> list[dict]:
@@ -174,6 +219,8 @@ def site_efficacy(doc: dict, wifi_rows: list[dict], uwb_rows: list[dict], *, set
     step = progress or (lambda _name: None)
     step("hold-out")
     holdout = wifi_holdout(doc, wifi_rows, settings=settings)
+    step("methods")
+    methods = method_holdout(doc, wifi_rows, uwb_rows, settings=settings)
     step("reference points")
     points = rp_accuracy(site, wifi_rows, tag_height_m=height)
     step("zone identification")
@@ -183,7 +230,7 @@ def site_efficacy(doc: dict, wifi_rows: list[dict], uwb_rows: list[dict], *, set
     known = [p["accuracy"] for p in points if p["accuracy"] is not None]
     return {
         "site_id": site.site_id, "survey_lines": {"wifi": len(wifi_rows), "uwb": len(uwb_rows)},
-        "wifi_holdout": holdout,
+        "wifi_holdout": holdout, "methods": methods,
         "rp_accuracy": {"classifier": "knn", "mean": _round(np.mean(known)) if known else None, "points": points},
         "zone_identification": zones, "zone_density": density,
         "warnings": [f"zone {z['zone']}: {z['warning']}" for z in density if z["warning"]]

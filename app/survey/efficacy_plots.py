@@ -71,16 +71,17 @@ def plot(efficacy: dict, name: str) -> bytes:
             _zones(ax, efficacy)
             never = ~np.isfinite(acc)
             art = ax.scatter(xy[~never, 0], xy[~never, 1], c=acc[~never], cmap="RdYlGn", vmin=0, vmax=1, s=30,
-                             edgecolors="k", linewidths=0.3)
+                             edgecolors="k", linewidths=0.3)  # an empty selection still carries the colour map
             if never.any():
-                ax.scatter(xy[never, 0], xy[never, 1], marker="x", color="k", s=20, label="never predicted")
+                ax.scatter(xy[never, 0], xy[never, 1], marker="x", color="k", s=20, label="no eq. 1 figure (one scan, or never predicted)")
                 ax.legend(fontsize=8, loc="upper right")
             fig.colorbar(art, ax=ax, label="RP accuracy (seed 001 eq. 1)")
             ax.set_aspect("equal", adjustable="datalim")
             ax.set_xlabel("x (m)")
             ax.set_ylabel("y (m)")
+            mean = efficacy["rp_accuracy"]["mean"]
             ax.set_title(f"{site}: accuracy per reference point (kNN, out-of-fold), mean "
-                         f"{efficacy['rp_accuracy']['mean']}", fontsize=9)
+                         f"{'-' if mean is None else mean}", fontsize=9)
     elif name == "zone_identification":
         curve = efficacy["zone_identification"]
         if not curve:

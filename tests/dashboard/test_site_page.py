@@ -116,6 +116,10 @@ def test_status_surveys_versions_and_accuracy_as_an_admin(browser, live_server, 
 
     page.get_by_role("tab", name="Accuracy").click()
     expect(page.get_by_test_id("accuracy-table")).to_contain_text("WiFi hold-out", timeout=60_000)
+    served = api.get(f"/api/v1/sites/{SITE}/efficacy").json()["methods"]
+    wifi_row = page.get_by_test_id("method-table").locator("tr[data-method='wifi']")
+    expect(wifi_row).to_contain_text(f"{served[0]['n_fixed']}/{served[0]['n']}")
+    expect(wifi_row).to_contain_text(f"{served[0]['mean_error_m']} m")
     for plot in ("holdout_cdf", "rp_accuracy"):
         page.wait_for_function(f"() => document.getElementById('plot-{plot}').naturalWidth > 0", timeout=60_000)
     page.screenshot(path=str(shots / "site-accuracy.png"), full_page=True)

@@ -12,10 +12,22 @@ from app.survey.efficacy import FAUL_DENSITY_PER_M2, holdout_split, site_efficac
 from app.survey.efficacy_plots import PLOTS, plot
 
 
-def _rows(lines: list[dict]) -> tuple[list[dict], list[dict]]:
+def _rows(lines: list[dict], doc: dict | None = None) -> tuple[list[dict], list[dict]]:
+    """Survey lines as the database gives them back (a ranges-form line also as its distance
+    vector, element i = the anchor with index i, as the import stores it)."""
+    index = {a["id"]: a["index"] for a in (doc or scenarios.five_room_flat())["anchors"]}
+
+    def vector(line: dict) -> list[float]:
+        if line.get("distances_m") is not None:
+            return line["distances_m"]
+        out = [0.0] * (max(index.values()) + 1)
+        for r in line["ranges"]:
+            out[index[r["anchor_id"]]] = r["distance_m"]
+        return out
+
     wifi = [{"floor": l["floor"], "x_m": l["x_m"], "y_m": l["y_m"], "rp_id": l.get("rp_id"), "rss": l["rss"]}
             for l in lines if l["kind"] == "wifi_fingerprint"]
-    uwb = [{"zone": l.get("zone"), "distances_m": l.get("distances_m"), "x_m": l.get("x_m"), "y_m": l.get("y_m"),
+    uwb = [{"zone": l.get("zone"), "distances_m": vector(l), "x_m": l.get("x_m"), "y_m": l.get("y_m"),
             "ranges": l.get("ranges")} for l in lines if l["kind"] == "uwb_fingerprint"]
     return wifi, uwb
 
@@ -124,3 +136,19 @@ def test_one_scan_per_point_leaves_eq_1_unmeasured_and_says_so():
     assert figures["rp_accuracy"]["points"] and all(p["accuracy"] is None for p in figures["rp_accuracy"]["points"])
     assert figures["rp_accuracy"]["mean"] is None
     assert any("one WiFi scan per reference point" in w for w in figures["warnings"])
+
+
+def test_every_method_is_scored_on_held_out_positions_of_its_own_kind():
+    doc = scenarios.five_room_flat()
+    lines = scenarios.survey_lines(doc, density_per_m2=2.0, rng=np.random.default_rng(4), scans_per_rp=2,
+                                   windows_per_rp=1, samples_per_range=3)
+    wifi, uwb = _rows(lines)
+    assert sum(1 for r in uwb if r["ranges"] and r["x_m"] is not None) >= 20  # labelled UWB points
+    figures = site_efficacy(doc, wifi, uwb, settings=Settings(database_url="sqlite://"))
+    table = {(m["method"], m["tested_on"]): m for m in figures["methods"]}
+    assert set(table) == {("wifi", "wifi"), ("lss", "uwb"), ("uwb", "uwb"), ("auto", "uwb")}
+    for row in table.values():
+        assert 0 < row["n_fixed"] <= row["n"] and row["mean_error_m"] is not None
+    # Ranging beats fingerprinting in the flat, and the held-out WiFi figure is the hold-out's.
+    assert table[("uwb", "uwb")]["mean_error_m"] < table[("wifi", "wifi")]["mean_error_m"]
+    assert table[("wifi", "wifi")]["n"] == figures["wifi_holdout"]["scans_held_out"]

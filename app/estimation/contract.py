@@ -245,7 +245,8 @@ class Survey:
     WiFi part (the whole site):
     rss_dbm : (f, a) dBm, NaN = not heard; scan_positions_m : (f, 2); scan_floors : (f,)
     object; scan_rp_ids : (f,) object, the reference point of each scan (its floor and
-    position where the survey named none).
+    position where the survey named none). floor_buildings : mapping floor label -> building
+    of the floors that name one (a multi-building site votes the building, then the floor).
 
     tag_height_m : float, the surveying tag's height.
     """
@@ -261,6 +262,7 @@ class Survey:
     scan_floors: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=object))
     scan_rp_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=object))
     tag_height_m: float = 1.0
+    floor_buildings: Mapping | None = None
 
     def __post_init__(self):
         m = self.anchor_positions_m.shape[0]

@@ -53,7 +53,10 @@ __all__ = [
     "WifiLocator",
     "WifiEstimate",
     "WifiKnn",
+    "cv_groups",
+    "live_distances_m",
     "represent_rss",
+    "score_wifi_grid",
     "select_wifi_knn",
 ]
 
@@ -319,9 +322,11 @@ class WifiKnn:
         *,
         query_folds: np.ndarray | None = None,
         fit_folds: np.ndarray | None = None,
+        exclude_of=None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """k nearest fingerprints of shifted queries, in chunks. With folds, a query never
-        sees the fingerprints of its own fold (cross-validation on the fitted survey)."""
+        sees the fingerprints of its own fold (cross-validation on the fitted survey); with
+        ``exclude_of`` (query rows (c,) -> (c, f) bool), never the ones it marks."""
         f = self.features_.shape[0]
         chunk = max(1, min(_CHUNK_ELEMENTS // f, _CHUNK_QUERIES))
         # Queries heard near each other share APs: chunking them together keeps the APs a
@@ -335,6 +340,9 @@ class WifiKnn:
             exclude = None
             if query_folds is not None:
                 exclude = query_folds[rows, None] == fit_folds[None, :]
+            if exclude_of is not None:
+                mask = exclude_of(rows)
+                exclude = mask if exclude is None else exclude | mask
             idx[rows], dist[rows] = self._kneighbors(q_all[rows], k, exclude=exclude)
         return idx, dist
 
@@ -645,6 +653,192 @@ DEFAULT_SELECTION_GRID: dict[str, tuple] = {
 }
 #: A floor miss counts like this many metres of horizontal error in the selection score.
 FLOOR_MISS_PENALTY_M = 20.0
+#: Side of the square cells (m) whose scans stay in one cross-validation fold (CV_CELL_M).
+CV_CELL_M = 4.0
+#: Live devices read a few dB off the surveyor's (WifiChannel.device_offset_sigma_db; phones
+#: differ by 3-6 dB, Laoudias et al. 2013): validation scans get such an offset each.
+LIVE_DEVICE_OFFSET_SIGMA_DB = 3.0
+#: Share of the buffered validation scans with no buffer (only the scan itself left out).
+BUFFER_NONE_SHARE = 0.25
+
+
+def cv_groups(
+    positions_m: np.ndarray,
+    floors: np.ndarray,
+    *,
+    cell_m: float = 4.0,
+    rp_ids: np.ndarray | None = None,
+    walks: np.ndarray | None = None,
+) -> np.ndarray:
+    """(f,) int group of each survey scan for grouped K-fold: scans that must stay together.
+
+    A live scan is taken somewhere the survey did not stand, later, often with another
+    device; a validation scan that meets near-duplicates of itself (the other scans of its
+    reference point, or the scans a metre away on the same walk) is placed far better than
+    any live scan will be, and the selection then picks a small k for it (issue 10 item 5:
+    5.9 m predicted, 13.4 m measured). So scans are joined (connected components) when
+    they share a floor and a square cell of side ``cell_m`` (the floor's grid, origin at
+    0), a reference point (``rp_ids``, None entries join nothing) or a walk (``walks``, a
+    survey session or walk id; None entries join nothing). Codes are 0..g-1 in order of
+    first appearance.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    pos = np.asarray(positions_m, dtype=float)
+    f = pos.shape[0]
+    floors_arr = np.asarray(floors, dtype=object)
+    if pos.shape != (f, 2) or floors_arr.shape != (f,):
+        raise ValueError(f"Expected positions_m (f, 2) and floors (f,), got {pos.shape}, {floors_arr.shape}")
+    if not (np.isfinite(cell_m) and cell_m > 0):
+        raise ValueError(f"Expected cell_m > 0, got {cell_m}")
+    cells = np.floor(pos / float(cell_m)).astype(np.int64)
+    keys: list[list] = [[("cell", fl, cx, cy) for fl, (cx, cy) in zip(floors_arr.tolist(), cells.tolist())]]
+    for name, values in (("rp", rp_ids), ("walk", walks)):
+        if values is None:
+            continue
+        arr = np.asarray(values, dtype=object)
+        if arr.shape != (f,):
+            raise ValueError(f"Expected {name} ids of shape ({f},), got {arr.shape}")
+        keys.append([None if v is None else (name, v) for v in arr.tolist()])
+    code: dict = {}
+    scan, node = [], []
+    for column in keys:
+        for i, key in enumerate(column):
+            if key is not None:
+                scan.append(i)
+                node.append(f + code.setdefault(key, len(code)))
+    n = f + len(code)
+    graph = coo_matrix((np.ones(len(scan)), (scan, node)), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    first = {}
+    return np.array([first.setdefault(lab, len(first)) for lab in labels[:f].tolist()], dtype=np.int64)
+
+
+def live_distances_m(
+    positions_m: np.ndarray,
+    floors: np.ndarray,
+    *,
+    rng: np.random.Generator | int | None = None,
+    n_points: int = 4000,
+    reach: float = 3.0,
+) -> np.ndarray:
+    """A sample of how far a live scan stands from the nearest surveyed position (m).
+
+    Live scans come from anywhere on the surveyed floors, not from the survey's points.
+    Per floor, ``n_points`` x (its share of the scans) points are drawn uniformly in the
+    bounding box of its surveyed positions; those within ``reach`` x the median spacing
+    (distance from a surveyed position to the nearest other one) of some surveyed position
+    are kept as the floor's walkable area (courtyards and unsurveyed wings fall out), and
+    their distances to the nearest surveyed position are returned, (n,) float.
+    """
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(rng)
+    pos = np.asarray(positions_m, dtype=float)
+    floors_arr = np.asarray(floors, dtype=object)
+    out = []
+    labels = list(dict.fromkeys(floors_arr.tolist()))
+    for label in labels:
+        on = floors_arr == label
+        points = np.unique(np.round(pos[on], 2), axis=0)
+        if points.shape[0] < 2:
+            continue
+        tree = cKDTree(points)
+        spacing = float(np.median(tree.query(points, k=2)[0][:, 1]))
+        n = max(100, int(round(n_points * on.mean())))
+        low, high = points.min(axis=0), points.max(axis=0)
+        sample = low + rng.random((n, 2)) * (high - low)
+        d = tree.query(sample)[0]
+        out.append(d[d <= reach * spacing])
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def _buffer_exclusion(pos, floors_arr, q_rows, radius_m, *, rp_ids=None, walks=None):
+    """(exclude_of, fewest left): the buffered leave-one-out of :func:`select_wifi_knn`.
+    Validation scan i (survey row ``q_rows[i]``) never meets itself, the scans of its
+    floor closer than ``radius_m[i]``, nor those of its reference point or walk."""
+    floor_codes = np.unique(floors_arr.astype(str), return_inverse=True)[1]
+
+    def codes(values):
+        if values is None:
+            return None
+        arr = np.asarray(values, dtype=object)
+        if arr.shape != floors_arr.shape:
+            raise ValueError(f"Expected ids of shape {floors_arr.shape}, got {arr.shape}")
+        lookup: dict = {}
+        return np.array([-1 - i if v is None else lookup.setdefault(v, len(lookup))
+                         for i, v in enumerate(arr.tolist())], dtype=np.int64)
+
+    rp, walk = codes(rp_ids), codes(walks)
+    r2 = np.asarray(radius_m, dtype=float) ** 2
+
+    def exclude_of(rows: np.ndarray) -> np.ndarray:
+        q = q_rows[rows]
+        d2 = ((pos[q, None, :] - pos[None, :, :]) ** 2).sum(axis=2)
+        out = (floor_codes[q, None] == floor_codes[None, :]) & (d2 < r2[rows, None])
+        out[np.arange(q.size), q] = True
+        for c in (rp, walk):
+            if c is not None:
+                out |= c[q, None] == c[None, :]
+        return out
+
+    fewest = pos.shape[0]
+    nearest_m = np.full(q_rows.size, np.inf)
+    for start in range(0, q_rows.size, 256):
+        rows = np.arange(start, min(start + 256, q_rows.size))
+        allowed = ~exclude_of(rows)
+        fewest = min(fewest, int(allowed.sum(axis=1).min()))
+        q = q_rows[rows]
+        same = allowed & (floor_codes[q, None] == floor_codes[None, :])
+        d2 = ((pos[q, None, :] - pos[None, :, :]) ** 2).sum(axis=2)
+        nearest_m[rows] = np.sqrt(np.where(same, d2, np.inf).min(axis=1))
+    return exclude_of, fewest, nearest_m
+
+
+def score_wifi_grid(
+    rss_dbm: np.ndarray,
+    positions_m: np.ndarray,
+    floors: np.ndarray,
+    test_rss_dbm: np.ndarray,
+    test_positions_m: np.ndarray,
+    test_floors: np.ndarray,
+    *,
+    candidates: Mapping[str, tuple] | None = None,
+    floor_miss_penalty_m: float = FLOOR_MISS_PENALTY_M,
+    groups_of_floor: Mapping | None = None,
+    not_heard_dbm: float = -105.0,
+    eps: float = 1e-6,
+) -> list[dict]:
+    """Every fixed setting of the selection grid fitted on the survey and scored on a test
+    set, with the selection's score (MDE + penalty x floor miss rate): the reference a
+    selection is measured against ("the best fixed setting of the grid on the test set").
+    One dict per combination (``params``, ``score``, ``mde_m``, ``floor_hit_rate``,
+    ``failed_rate``), in grid order."""
+    grid = _selection_grid(candidates)
+    rss = as_rss(rss_dbm, None)
+    pos = np.asarray(positions_m, dtype=float)
+    floors_arr = np.asarray(floors, dtype=object)
+    k_max = max([int(k) for k in grid["n_neighbors"]]
+                + [int(kf) for kf in grid["floor_neighbors"] if kf is not None])
+    return _grid_rows(
+        grid, rss, pos, floors_arr, None, np.asarray(test_positions_m, dtype=float),
+        np.asarray(test_floors, dtype=object), query_folds=None, fit_folds=None, k_max=k_max,
+        floor_miss_penalty_m=floor_miss_penalty_m, groups_of_floor=groups_of_floor,
+        not_heard_dbm=not_heard_dbm, eps=eps, min_accuracy_m=0.0, queries_rss=test_rss_dbm)
+
+
+def _selection_grid(candidates: Mapping[str, tuple] | None) -> dict[str, tuple]:
+    grid = dict(DEFAULT_SELECTION_GRID)
+    if candidates is not None:
+        unknown = set(candidates) - set(grid)
+        if unknown:
+            raise ValueError(f"Expected candidate keys among {sorted(grid)}, got {sorted(unknown)}")
+        grid.update({key: tuple(value) for key, value in candidates.items()})
+    for key, values in grid.items():
+        if len(values) == 0:
+            raise ValueError(f"Expected at least one candidate {key}, got none")
+    return grid
 
 
 def select_wifi_knn(
@@ -653,6 +847,10 @@ def select_wifi_knn(
     floors: np.ndarray,
     *,
     groups: np.ndarray | None = None,
+    walks: np.ndarray | None = None,
+    validation: str = "buffer",
+    cell_m: float | None = None,
+    device_offset_sigma_db: float = LIVE_DEVICE_OFFSET_SIGMA_DB,
     candidates: Mapping[str, tuple] | None = None,
     folds: int = 5,
     rng: np.random.Generator | int | None = None,
@@ -663,20 +861,34 @@ def select_wifi_knn(
     eps: float = 1e-6,
     min_accuracy_m: float = 1.0,
 ) -> tuple[WifiKnn, dict]:
-    """Choose WkNN settings for one site by grouped K-fold cross-validation on its survey,
-    then fit them on the whole survey.
+    """Choose WkNN settings for one site by a test-like validation on its survey, then fit
+    them on the whole survey.
 
     METHODS.md ("WiFi fingerprinting"): no single k / metric wins on every building, so the
     site chooses them from its own survey. Every combination of ``candidates`` (a grid over
     "metric", "representation", "n_neighbors", "weighted", "weight_power",
     "floor_neighbors"; missing keys
-    take :data:`DEFAULT_SELECTION_GRID`) is scored out-of-fold:
+    take :data:`DEFAULT_SELECTION_GRID`) is scored on validation scans of the survey, each
+    matched against the fingerprints it is allowed to meet:
 
-    - **Folds by group.** ``groups`` (f,) are reference-point ids: the groups are shuffled
-      and dealt to ``folds`` folds, and a scan is only ever matched against the
-      fingerprints of the other folds, so the scans of one RP never sit on both sides
-      (the validation scan is then, like a live scan, somewhere the survey did not stand).
-      Without ``groups``, scans with the same floor and position form one group.
+    - **validation="buffer"** (default; issue 10 item 5). A live scan stands somewhere the
+      survey did not, typically a metre or two from the nearest surveyed point, and comes
+      from another device. Testing a survey scan against the rest of its survey instead
+      meets near-duplicates (its reference point's other scans, its walk's neighbours a
+      metre away) and picked k = 3-5 with 5.9 m predicted where the real test gave 13.4 m.
+      So: (1) :func:`live_distances_m` samples how far live scans stand from the survey
+      (uniform over each floor's surveyed area); (2) each validation scan gets a buffer of
+      random radius (none for ``BUFFER_NONE_SHARE`` of them, else uniform up to twice the
+      95th percentile of the live distances) inside which it meets no fingerprint of its
+      floor, nor any of its walk (``walks``), and an RSS offset of
+      ``device_offset_sigma_db`` x N(0, 1) dB on every AP it hears (another device);
+      (3) every figure is read at the live distances (:func:`_at_live_distances`: the
+      per-scan score as a function of the distance to the nearest fingerprint met, averaged
+      over the live sample), a covariate-shift correction of the estimate.
+    - **validation="folds"**: grouped K-fold. Groups are connected components of scans that
+      share a ``cell_m`` cell of one floor, a reference point (``groups``) or a walk
+      (:func:`cv_groups`); with ``cell_m`` ~0 and no walks this is the old grouping by
+      reference point, whose estimate was overconfident on one-scan-per-point surveys.
     - **Score** = mean over the validation scans of (2D error in m + ``floor_miss_penalty_m``
       if the floor is wrong) = MDE + penalty x floor miss rate. A scan the model cannot
       place (status 1) counts as a floor miss with a horizontal error of the penalty.
@@ -693,8 +905,11 @@ def select_wifi_knn(
     Parameters
     ----------
     rss_dbm : (f, a) float, NaN where not heard. positions_m : (f, 2) m. floors : (f,) labels.
-    groups : (f,) hashable, reference-point id of each scan, or None.
-    folds : int >= 2, at most the number of groups.
+    groups : (f,) hashable, reference-point id of each scan, or None (folds only).
+    walks : (f,) hashable, the survey walk or session of each scan, or None.
+    validation : "buffer" or "folds"; cell_m : the folds' cell side (default ``CV_CELL_M``).
+    device_offset_sigma_db : float >= 0, the validation scans' device offset (buffer only).
+    folds : int >= 2, at most the number of groups (folds only).
     rng : numpy Generator or seed (fold assignment and query subsample).
     groups_of_floor, not_heard_dbm, eps, min_accuracy_m : fixed settings of every candidate
         (see :class:`WifiKnn`).
@@ -707,15 +922,7 @@ def select_wifi_knn(
     ``floor_miss_penalty_m`` and ``candidates`` (one dict per combination, best first).
     """
     rng = np.random.default_rng(rng)
-    grid = dict(DEFAULT_SELECTION_GRID)
-    if candidates is not None:
-        unknown = set(candidates) - set(grid)
-        if unknown:
-            raise ValueError(f"Expected candidate keys among {sorted(grid)}, got {sorted(unknown)}")
-        grid.update({key: tuple(value) for key, value in candidates.items()})
-    for key, values in grid.items():
-        if len(values) == 0:
-            raise ValueError(f"Expected at least one candidate {key}, got none")
+    grid = _selection_grid(candidates)
     if not floor_miss_penalty_m >= 0:
         raise ValueError(f"Expected floor_miss_penalty_m >= 0, got {floor_miss_penalty_m}")
 
@@ -727,39 +934,98 @@ def select_wifi_knn(
         raise ValueError(f"Expected positions_m of shape ({f}, 2), got {pos.shape}")
     if floors_arr.shape != (f,):
         raise ValueError(f"Expected floors of shape ({f},), got {floors_arr.shape}")
-    if groups is None:
-        keys = list(zip(floors_arr.tolist(), pos[:, 0].tolist(), pos[:, 1].tolist()))
-    else:
-        keys = np.asarray(groups, dtype=object)
-        if keys.shape != (f,):
-            raise ValueError(f"Expected groups of shape ({f},), got {keys.shape}")
-        keys = keys.tolist()
-    group_code = {g: i for i, g in enumerate(dict.fromkeys(keys))}
-    group_of_scan = np.array([group_code[g] for g in keys], dtype=np.int64)
-    n_groups = len(group_code)
     folds = int(folds)
-    if not 2 <= folds <= n_groups:
-        raise ValueError(f"Expected 2 <= folds <= n_groups = {n_groups}, got {folds}")
-    fold_of_group = np.empty(n_groups, dtype=np.int64)
-    fold_of_group[rng.permutation(n_groups)] = np.arange(n_groups) % folds
-    fit_folds = fold_of_group[group_of_scan]
-
+    if validation not in ("buffer", "folds"):
+        raise ValueError(f"Expected validation 'buffer' or 'folds', got {validation!r}")
     k_values = [int(k) for k in grid["n_neighbors"]]
     kf_values = [None if kf is None else int(kf) for kf in grid["floor_neighbors"]]
     k_max = max(k_values + [kf for kf in kf_values if kf is not None])
-    smallest_outside = f - np.bincount(fit_folds, minlength=folds).max()
-    if k_max > smallest_outside:
-        raise ValueError(
-            f"Expected every candidate k <= the scans outside the largest fold "
-            f"({smallest_outside}), got k = {k_max}"
-        )
     if max_queries is not None and f > int(max_queries):
         q_rows = np.sort(rng.choice(f, int(max_queries), replace=False))
     else:
         q_rows = np.arange(f)
     truth_pos = pos[q_rows]
     truth_floor = floors_arr[q_rows]
+    walks_used = walks is not None
+    query_folds = fit_folds = exclude_of = None
+    live = None
+    if validation == "folds":
+        if cell_m is None:
+            cell_m = CV_CELL_M
+        group_of_scan = cv_groups(pos, floors_arr, cell_m=cell_m, rp_ids=groups, walks=walks)
+        if walks_used and group_of_scan.max() + 1 < folds:
+            # Fewer walks than folds: folds by place only (a walk then spans several folds).
+            group_of_scan = cv_groups(pos, floors_arr, cell_m=cell_m, rp_ids=groups)
+            walks_used = False
+        n_groups = int(group_of_scan.max()) + 1 if f else 0
+        if not 2 <= folds <= n_groups:
+            raise ValueError(f"Expected 2 <= folds <= n_groups = {n_groups}, got {folds}")
+        fold_of_group = np.empty(n_groups, dtype=np.int64)
+        fold_of_group[rng.permutation(n_groups)] = np.arange(n_groups) % folds
+        fit_folds = fold_of_group[group_of_scan]
+        query_folds = fit_folds[q_rows]
+        smallest_outside = f - np.bincount(fit_folds, minlength=folds).max()
+    else:
+        live = live_distances_m(pos, floors_arr, rng=rng)
+        # Buffers of every size, from none (the scan's reference-point twins stay) to twice
+        # the far end of the live distances, so errors are seen at every distance a live
+        # scan may stand from the survey.
+        top = 2.0 * float(np.quantile(live, 0.95)) if live.size else 0.0
+        radius_m = np.where(rng.random(q_rows.size) < BUFFER_NONE_SHARE, 0.0,
+                            rng.uniform(0.0, top, q_rows.size))
+        exclude_of, smallest_outside, nearest_m = _buffer_exclusion(
+            pos, floors_arr, q_rows, radius_m, rp_ids=None, walks=walks)
+        n_groups = int(q_rows.size)
+    if k_max > smallest_outside:
+        raise ValueError(
+            f"Expected every candidate k <= the scans a validation scan may meet "
+            f"({smallest_outside}), got k = {k_max}"
+        )
 
+    rows = _grid_rows(
+        grid, rss, pos, floors_arr, q_rows, truth_pos, truth_floor, query_folds=query_folds,
+        fit_folds=fit_folds, k_max=k_max, floor_miss_penalty_m=floor_miss_penalty_m,
+        groups_of_floor=groups_of_floor, not_heard_dbm=not_heard_dbm, eps=eps,
+        min_accuracy_m=min_accuracy_m, exclude_of=exclude_of,
+        expected_at=None if live is None else (nearest_m, live),
+        queries_rss=None if validation != "buffer" or not device_offset_sigma_db else
+            rss[q_rows] + device_offset_sigma_db * rng.standard_normal((q_rows.size, 1)))
+    scores = np.array([row["score"] for row in rows])
+    best = rows[int(np.argmin(scores))]
+    order = np.argsort(scores, kind="stable")
+    model = WifiKnn(
+        **best["params"], not_heard_dbm=not_heard_dbm, eps=eps, min_accuracy_m=min_accuracy_m,
+        groups_of_floor=groups_of_floor,
+    ).fit(rss, pos, floors_arr)
+    report = {
+        "params": dict(best["params"]),
+        "score": best["score"],
+        "mde_m": best["mde_m"],
+        "floor_hit_rate": best["floor_hit_rate"],
+        "failed_rate": best["failed_rate"],
+        "n_scans": int(f),
+        "n_groups": int(n_groups),
+        "validation": validation,
+        "cell_m": None if cell_m is None else float(cell_m),
+        "live_distance_m": None if live is None or not live.size else
+            {"mean": float(live.mean()), "p50": float(np.median(live)), "p95": float(np.quantile(live, 0.95))},
+        "walks_used": bool(walks_used),
+        "n_queries": int(q_rows.size),
+        "folds": folds,
+        "floor_miss_penalty_m": float(floor_miss_penalty_m),
+        "candidates": [rows[i] for i in order],
+    }
+    return model, report
+
+
+def _grid_rows(grid, rss, pos, floors_arr, q_rows, truth_pos, truth_floor, *, query_folds, fit_folds, k_max,
+               floor_miss_penalty_m, groups_of_floor, not_heard_dbm, eps, min_accuracy_m,
+               queries_rss=None, exclude_of=None, expected_at=None) -> list[dict]:
+    """One score row per combination of ``grid``: each query (survey rows ``q_rows``, or
+    the scans ``queries_rss`` when given) voted from its ``k_max`` nearest fingerprints,
+    out of its own fold when folds are given."""
+    k_values = [int(k) for k in grid["n_neighbors"]]
+    kf_values = [None if kf is None else int(kf) for kf in grid["floor_neighbors"]]
     rows: list[dict] = []
     for metric, representation in itertools.product(grid["metric"], grid["representation"]):
         if representation == "raw" and metric != "braycurtis":
@@ -769,10 +1035,12 @@ def select_wifi_knn(
             not_heard_dbm=not_heard_dbm, eps=eps, min_accuracy_m=min_accuracy_m,
             groups_of_floor=groups_of_floor,
         ).fit(rss, pos, floors_arr)
-        Q = model.features_[q_rows]
-        idx, dist = model._neighbors_batched(
-            Q, k_max, query_folds=fit_folds[q_rows], fit_folds=fit_folds
-        )
+        if queries_rss is None:
+            Q = model.features_[q_rows]
+        else:
+            Q = model._represent(as_rss(queries_rss, model.n_aps_)) - model._base()
+        idx, dist = model._neighbors_batched(Q, k_max, query_folds=query_folds, fit_folds=fit_folds,
+                                             exclude_of=exclude_of)
         shares = _shares(Q, model.features_, idx)
         weightings = [(False, 1.0)] if False in grid["weighted"] else []
         if True in grid["weighted"]:
@@ -792,45 +1060,60 @@ def select_wifi_knn(
                     min_accuracy_m=0.0, with_accuracy=False, shares=shares,
                 )
                 rows.append(_score_row(
-                    est, truth_pos, truth_floor, floor_miss_penalty_m,
+                    est, truth_pos, truth_floor, floor_miss_penalty_m, expected_at=expected_at,
+                    params=
                     {"n_neighbors": k, "metric": metric, "representation": representation,
                      "weighted": weighted, "weight_power": power, "floor_neighbors": kf},
                 ))
-    scores = np.array([row["score"] for row in rows])
-    best = rows[int(np.argmin(scores))]
-    order = np.argsort(scores, kind="stable")
-    model = WifiKnn(
-        **best["params"], not_heard_dbm=not_heard_dbm, eps=eps, min_accuracy_m=min_accuracy_m,
-        groups_of_floor=groups_of_floor,
-    ).fit(rss, pos, floors_arr)
-    report = {
-        "params": dict(best["params"]),
-        "score": best["score"],
-        "mde_m": best["mde_m"],
-        "floor_hit_rate": best["floor_hit_rate"],
-        "failed_rate": best["failed_rate"],
-        "n_scans": int(f),
-        "n_groups": int(n_groups),
-        "n_queries": int(q_rows.size),
-        "folds": folds,
-        "floor_miss_penalty_m": float(floor_miss_penalty_m),
-        "candidates": [rows[i] for i in order],
-    }
-    return model, report
+    return rows
 
 
-def _score_row(est: WifiEstimate, truth_pos, truth_floor, penalty_m: float, params: dict) -> dict:
+def _score_row(est: WifiEstimate, truth_pos, truth_floor, penalty_m: float, *, params: dict,
+               expected_at=None) -> dict:
+    """Scores of one setting. With ``expected_at = (nearest_m, live_m)`` every figure is
+    its expectation at live distances (:func:`_at_live_distances`), else the plain mean."""
     ok = est.status == 0
     err = np.linalg.norm(est.position_m - truth_pos, axis=1)
     miss = ~ok | (est.floor != truth_floor)
     per_scan = np.where(ok, err, penalty_m) + penalty_m * miss
+    if expected_at is None:
+        def mean(v, where=None):
+            v = v if where is None else v[where]
+            return float(v.mean()) if v.size else float("nan")
+    else:
+        def mean(v, where=None):
+            return _at_live_distances(v, *expected_at, where=where)
     return {
         "params": params,
-        "score": float(per_scan.mean()),
-        "mde_m": float(err[ok].mean()) if ok.any() else float("nan"),
-        "floor_hit_rate": float(1.0 - miss.mean()),
-        "failed_rate": float(1.0 - ok.mean()),
+        "score": mean(per_scan),
+        "mde_m": mean(err, ok),
+        "floor_hit_rate": 1.0 - mean(miss.astype(float)),
+        "failed_rate": 1.0 - mean(ok.astype(float)),
     }
+
+
+def _at_live_distances(values, nearest_m, live_m, *, where=None, bins: int = 8) -> float:
+    """E[value] at a live scan's distance from the survey.
+
+    values : (q,) per validation scan; nearest_m : (q,) distance from each validation scan
+    to the nearest surveyed position it was allowed to meet; live_m : a sample of live
+    distances (:func:`live_distances_m`). The validation scans are binned by ``nearest_m``
+    (quantiles), each bin's mean value placed at its mean distance, and the curve read by
+    linear interpolation (flat past its ends) at every live distance: the covariate-shift
+    correction of a regression on the one feature that differs (Sugiyama et al. 2007,
+    importance-weighted cross-validation, with the weights replaced by the curve)."""
+    v = np.asarray(values, dtype=float)
+    d = np.asarray(nearest_m, dtype=float)
+    keep = np.isfinite(d) if where is None else (np.isfinite(d) & where)
+    v, d = v[keep], d[keep]
+    if v.size == 0:
+        return float("nan")
+    order = np.argsort(d, kind="stable")
+    parts = [p for p in np.array_split(order, min(bins, v.size)) if p.size]
+    centre = np.array([d[p].mean() for p in parts])
+    level = np.array([v[p].mean() for p in parts])
+    centre, first = np.unique(centre, return_index=True)
+    return float(np.interp(live_m, centre, level[first]).mean())
 
 
 # --------------------------------------------------------------------------- the method
@@ -877,14 +1160,20 @@ class WifiLocator:
         f = survey.n_scans
         if f == 0 or self.n_aps_ == 0:
             return self
+        buildings = dict(survey.floor_buildings or {})
+        # Building, then floor, then position where the site has several buildings.
+        groups_of_floor = buildings if len(set(buildings.values())) > 1 else None
         if f >= MIN_SCANS_TO_SELECT:
             # Scans of one reference point stay together in the folds.
             candidates = None if k is None else {"n_neighbors": (int(k),)}
+            # Buffered validation (select_wifi_knn): validation scans meet the survey only
+            # beyond a buffer, and their errors are read at live scans' distances.
             self.knn_, self.selection_ = select_wifi_knn(
                 survey.rss_dbm, survey.scan_positions_m, survey.scan_floors, groups=scan_groups(survey),
-                candidates=candidates, rng=0)
+                candidates=candidates, groups_of_floor=groups_of_floor, rng=0)
         else:
-            self.knn_ = WifiKnn(n_neighbors=min(int(k or DEFAULT_NEIGHBORS), f)).fit(
+            self.knn_ = WifiKnn(n_neighbors=min(int(k or DEFAULT_NEIGHBORS), f),
+                                groups_of_floor=groups_of_floor).fit(
                 survey.rss_dbm, survey.scan_positions_m, survey.scan_floors)
         return self
 

@@ -27,6 +27,7 @@ class FloorModel:
     zone_ids: tuple[str, ...]
     zone_names: tuple[str | None, ...]
     zone_polygons_m: tuple[np.ndarray, ...]
+    building: str | None = None  # the deployment floor's building (WiFi votes it before the floor)
 
     def zones_of(self, points_m: np.ndarray) -> list[str | None]:
         """The first zone containing each point (zones may overlap; the first by id wins)."""
@@ -99,6 +100,7 @@ class SiteModel:
                 zone_ids=tuple(z["id"] for z in zones),
                 zone_names=tuple(z.get("name") for z in zones),
                 zone_polygons_m=tuple(np.asarray(z["polygon"], dtype=float) for z in zones),
+                building=floor.get("building"),
             )
         return cls(
             site_id=doc["site"]["id"],
@@ -179,5 +181,6 @@ class SiteModel:
             scan_positions_m=np.array([[f["x_m"], f["y_m"]] for f in usable], dtype=float).reshape(-1, 2),
             scan_floors=np.array([f["floor"] for f in usable], dtype=object),
             scan_rp_ids=np.array([f.get("rp_id") for f in usable], dtype=object),
+            floor_buildings={fid: fm.building for fid, fm in self.floors.items() if fm.building is not None},
             tag_height_m=tag_height_m,
         )

@@ -246,12 +246,16 @@ def test_selection_folds_keep_a_reference_point_on_one_side():
     rss, pos, floors = make_survey(n_fp=60, seed=8)
     rss_rep, pos_rep = np.repeat(rss, 5, axis=0), np.repeat(pos, 5, axis=0)
     rp = np.repeat(np.arange(60), 5)
-    _, report = select_wifi_knn(rss_rep, pos_rep, np.repeat(floors, 5), groups=rp,
-                                candidates={"n_neighbors": (1, 3)}, rng=0)
+    _, report = select_wifi_knn(rss_rep, pos_rep, np.repeat(floors, 5), groups=rp, validation="folds",
+                                cell_m=1e-3, candidates={"n_neighbors": (1, 3)}, rng=0)
     assert min(row["mde_m"] for row in report["candidates"]) > 5.0
-    _, derived = select_wifi_knn(rss_rep, pos_rep, np.repeat(floors, 5),
+    _, derived = select_wifi_knn(rss_rep, pos_rep, np.repeat(floors, 5), validation="folds", cell_m=1e-3,
                                  candidates={"n_neighbors": (1, 3)}, rng=0)
     assert derived["n_groups"] == 60  # same floor and position = one RP
+    # The buffered validation never meets a scan's twins beyond its share without a buffer.
+    _, buffered = select_wifi_knn(rss_rep, pos_rep, np.repeat(floors, 5), groups=rp,
+                                  candidates={"n_neighbors": (1, 3)}, rng=0)
+    assert min(row["mde_m"] for row in buffered["candidates"]) > 1.0
 
 
 def test_selection_picks_a_sensible_model_on_the_simulated_los_hall():

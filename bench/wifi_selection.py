@@ -14,8 +14,8 @@ point along walks and with many scans per reference point; UJIIndoorLoc
 validation scans of that building) and per phone (the whole site, with building then
 floor voted, tested on each phone's validation scans).
 
-    python bench/wifi_selection.py             # about a minute on 2 cores
-    python bench/wifi_selection.py --only sim
+    python bench/wifi_selection.py             # about 5 minutes on 2 cores (UJIIndoorLoc: 4)
+    python bench/wifi_selection.py --only sim  # 15 s
 """
 
 from __future__ import annotations
@@ -39,6 +39,8 @@ PEER = {"n_neighbors": 13, "metric": "braycurtis", "representation": "powed", "w
         "weight_power": 1.0, "floor_neighbors": None}
 #: The old grouping: scans of one reference point (or one exact position) only.
 BEFORE_CELL_M = 1e-3
+#: Also score grouped K-fold by 4 m cells (``--cells``).
+CELLS = False
 
 
 def _key(params: dict) -> tuple:
@@ -56,12 +58,14 @@ def compare(data: dict, *, groups_of_floor=None, tests: dict[str, np.ndarray] | 
         rows = score_wifi_grid(data["rss"], data["pos"], data["floors"], data["test_rss"][mask],
                                data["test_pos"][mask], data["test_floors"][mask], groups_of_floor=groups_of_floor)
         rows_by_test[name] = {_key(r["params"]): r for r in rows}
-    for label, validation, cell_m in (("before", "folds", BEFORE_CELL_M), ("cells_4m", "folds", 4.0),
-                                      ("after", "buffer", None)):
+    variants = [("before", "folds", BEFORE_CELL_M), ("after", "buffer", None)]
+    if CELLS:
+        variants.insert(1, ("cells_4m", "folds", 4.0))
+    for label, validation, cell_m in variants:
         _, report = select_wifi_knn(data["rss"], data["pos"], data["floors"], groups=data.get("rp"),
                                     validation=validation, cell_m=cell_m, groups_of_floor=groups_of_floor, rng=0)
-        out[label] = {"params": report["params"], "cv_score_m": round(report["score"], 3),
-                      "cv_floor_hit": round(report["floor_hit_rate"], 4), "n_groups": report["n_groups"],
+        out[label] = {"params": report["params"], "cv_score_m": round(report["expected_score"], 3),
+                      "cv_floor_hit": round(report["expected_floor_hit_rate"], 4), "n_groups": report["n_groups"],
                       "cell_m": report["cell_m"], "walks_used": report["walks_used"], "test": {}}
         for name, by_key in rows_by_test.items():
             chosen = by_key[_key(report["params"])]
@@ -72,7 +76,7 @@ def compare(data: dict, *, groups_of_floor=None, tests: dict[str, np.ndarray] | 
                 "floor_hit": round(chosen["floor_hit_rate"], 4),
                 "best_fixed_score_m": round(best["score"], 3), "best_fixed_params": best["params"],
                 "vs_best": round(chosen["score"] / best["score"] - 1.0, 4),
-                "cv_vs_test": round(report["score"] / chosen["score"] - 1.0, 4),
+                "cv_vs_test": round(report["expected_score"] / chosen["score"] - 1.0, 4),
                 "peer_score_m": round(peer["score"], 3), "peer_mde_m": round(peer["mde_m"], 3),
                 "peer_floor_hit": round(peer["floor_hit_rate"], 4),
                 "vs_peer": round(chosen["score"] / peer["score"] - 1.0, 4),
@@ -115,7 +119,10 @@ def uji() -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", choices=["sim", "uji"], action="append")
+    parser.add_argument("--cells", action="store_true", help="also grouped K-fold by 4 m cells")
     args = parser.parse_args()
+    global CELLS
+    CELLS = args.cells
     started = time.monotonic()
     result: dict = {}
     if not args.only or "sim" in args.only:

@@ -655,8 +655,10 @@ DEFAULT_SELECTION_GRID: dict[str, tuple] = {
 FLOOR_MISS_PENALTY_M = 20.0
 #: Side of the square cells (m) whose scans stay in one cross-validation fold (CV_CELL_M).
 CV_CELL_M = 4.0
-#: Live devices read a few dB off the surveyor's (WifiChannel.device_offset_sigma_db; phones
-#: differ by 3-6 dB, Laoudias et al. 2013): validation scans get such an offset each.
+#: Live devices read several dB off the surveyor's: each validation scan gets an offset of
+#: N(0, this^2) dB. 3 dB (the simulated devices' spread) left UJIIndoorLoc's building 2
+#: choosing a gain-sensitive model (Manhattan on "exponential") 39 % worse on its phones
+#: than the best; 6 dB picks within 0.5 % there and moves no other set much (bench/wifi_selection.py).
 LIVE_DEVICE_OFFSET_SIGMA_DB = 3.0
 #: Share of the buffered validation scans with no buffer (only the scan itself left out).
 BUFFER_NONE_SHARE = 0.25
@@ -715,13 +717,22 @@ def cv_groups(
     return np.array([first.setdefault(lab, len(first)) for lab in labels[:f].tolist()], dtype=np.int64)
 
 
+def _device_offsets_db(sigma_db: float, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """((n, 1) RSS offsets of live devices, (n,) bool nominal): N(0, s^2) with s = sigma_db
+    for half of them (nominal) and 2 sigma_db for the other half (most phones read within a
+    few dB of the surveyor's, some much further: a heavy-tailed scale mixture)."""
+    nominal = rng.random(n) < 0.5
+    scale = np.where(nominal, 1.0, 2.0) * float(sigma_db)
+    return (scale * rng.standard_normal(n))[:, None], nominal
+
+
 def live_distances_m(
     positions_m: np.ndarray,
     floors: np.ndarray,
     *,
     rng: np.random.Generator | int | None = None,
     n_points: int = 4000,
-    reach: float = 3.0,
+    reach: float = 1.5,
 ) -> np.ndarray:
     """A sample of how far a live scan stands from the nearest surveyed position (m).
 
@@ -729,8 +740,11 @@ def live_distances_m(
     Per floor, ``n_points`` x (its share of the scans) points are drawn uniformly in the
     bounding box of its surveyed positions; those within ``reach`` x the median spacing
     (distance from a surveyed position to the nearest other one) of some surveyed position
-    are kept as the floor's walkable area (courtyards and unsurveyed wings fall out), and
-    their distances to the nearest surveyed position are returned, (n,) float.
+    are kept as the floor's walkable area (room interiors away from the surveyed doors,
+    courtyards and unsurveyed wings fall out), and their distances to the nearest surveyed
+    position are returned, (n,) float. With 1.5 the mean is within 5 % of the test
+    points' on the simulated sites and 0.9-1.6x it on UJIIndoorLoc's buildings (1.8 / 4.6 /
+    2.8 m against 1.2 / 2.8 / 2.5 m).
     """
     from scipy.spatial import cKDTree
 
@@ -881,7 +895,9 @@ def select_wifi_knn(
       random radius (none for ``BUFFER_NONE_SHARE`` of them, else uniform up to twice the
       95th percentile of the live distances) inside which it meets no fingerprint of its
       floor, nor any of its walk (``walks``), and an RSS offset of
-      ``device_offset_sigma_db`` x N(0, 1) dB on every AP it hears (another device);
+      ``device_offset_sigma_db`` x N(0, 1) dB on every AP it hears (another device), or
+      twice that for half of them (phones far off the surveyor's: what is minimised guards
+      against them; ``expected_*``, the estimate of the live error, leaves them out);
       (3) every figure is read at the live distances (:func:`_at_live_distances`: the
       per-scan score as a function of the distance to the nearest fingerprint met, averaged
       over the live sample), a covariate-shift correction of the estimate.
@@ -918,7 +934,9 @@ def select_wifi_knn(
     -------
     (model, report) : ``WifiKnn`` with the best settings fitted on all scans, and a dict
     with ``params`` (the chosen settings), ``score``, ``mde_m``, ``floor_hit_rate``,
-    ``failed_rate`` of the winner, ``n_scans``, ``n_groups``, ``n_queries``, ``folds``,
+    ``failed_rate`` of the winner, ``expected_score`` / ``expected_mde_m`` /
+    ``expected_floor_hit_rate`` (the estimate of the live figures; the same as the plain
+    ones for folds), ``validation``, ``live_distance_m``, ``n_scans``, ``n_groups``, ``n_queries``, ``folds``,
     ``floor_miss_penalty_m`` and ``candidates`` (one dict per combination, best first).
     """
     rng = np.random.default_rng(rng)
@@ -982,14 +1000,17 @@ def select_wifi_knn(
             f"({smallest_outside}), got k = {k_max}"
         )
 
+    queries_rss = nominal = None
+    if validation == "buffer" and device_offset_sigma_db:
+        offsets_db, nominal = _device_offsets_db(device_offset_sigma_db, q_rows.size, rng)
+        queries_rss = rss[q_rows] + offsets_db
     rows = _grid_rows(
         grid, rss, pos, floors_arr, q_rows, truth_pos, truth_floor, query_folds=query_folds,
         fit_folds=fit_folds, k_max=k_max, floor_miss_penalty_m=floor_miss_penalty_m,
         groups_of_floor=groups_of_floor, not_heard_dbm=not_heard_dbm, eps=eps,
         min_accuracy_m=min_accuracy_m, exclude_of=exclude_of,
         expected_at=None if live is None else (nearest_m, live),
-        queries_rss=None if validation != "buffer" or not device_offset_sigma_db else
-            rss[q_rows] + device_offset_sigma_db * rng.standard_normal((q_rows.size, 1)))
+        queries_rss=queries_rss, nominal=nominal)
     scores = np.array([row["score"] for row in rows])
     best = rows[int(np.argmin(scores))]
     order = np.argsort(scores, kind="stable")
@@ -1003,6 +1024,10 @@ def select_wifi_knn(
         "mde_m": best["mde_m"],
         "floor_hit_rate": best["floor_hit_rate"],
         "failed_rate": best["failed_rate"],
+        # The estimate of the live error: devices within device_offset_sigma_db only.
+        "expected_score": best.get("expected_score", best["score"]),
+        "expected_mde_m": best.get("expected_mde_m", best["mde_m"]),
+        "expected_floor_hit_rate": best.get("expected_floor_hit_rate", best["floor_hit_rate"]),
         "n_scans": int(f),
         "n_groups": int(n_groups),
         "validation": validation,
@@ -1020,7 +1045,7 @@ def select_wifi_knn(
 
 def _grid_rows(grid, rss, pos, floors_arr, q_rows, truth_pos, truth_floor, *, query_folds, fit_folds, k_max,
                floor_miss_penalty_m, groups_of_floor, not_heard_dbm, eps, min_accuracy_m,
-               queries_rss=None, exclude_of=None, expected_at=None) -> list[dict]:
+               queries_rss=None, exclude_of=None, expected_at=None, nominal=None) -> list[dict]:
     """One score row per combination of ``grid``: each query (survey rows ``q_rows``, or
     the scans ``queries_rss`` when given) voted from its ``k_max`` nearest fingerprints,
     out of its own fold when folds are given."""
@@ -1060,7 +1085,7 @@ def _grid_rows(grid, rss, pos, floors_arr, q_rows, truth_pos, truth_floor, *, qu
                     min_accuracy_m=0.0, with_accuracy=False, shares=shares,
                 )
                 rows.append(_score_row(
-                    est, truth_pos, truth_floor, floor_miss_penalty_m, expected_at=expected_at,
+                    est, truth_pos, truth_floor, floor_miss_penalty_m, expected_at=expected_at, nominal=nominal,
                     params=
                     {"n_neighbors": k, "metric": metric, "representation": representation,
                      "weighted": weighted, "weight_power": power, "floor_neighbors": kf},
@@ -1069,9 +1094,11 @@ def _grid_rows(grid, rss, pos, floors_arr, q_rows, truth_pos, truth_floor, *, qu
 
 
 def _score_row(est: WifiEstimate, truth_pos, truth_floor, penalty_m: float, *, params: dict,
-               expected_at=None) -> dict:
+               expected_at=None, nominal=None) -> dict:
     """Scores of one setting. With ``expected_at = (nearest_m, live_m)`` every figure is
-    its expectation at live distances (:func:`_at_live_distances`), else the plain mean."""
+    its expectation at live distances (:func:`_at_live_distances`), else the plain mean.
+    With ``nominal`` (q,) bool, ``expected_*`` are the same figures over those scans only
+    (the estimate of the test error), while ``score`` (what is minimised) uses all."""
     ok = est.status == 0
     err = np.linalg.norm(est.position_m - truth_pos, axis=1)
     miss = ~ok | (est.floor != truth_floor)
@@ -1083,13 +1110,20 @@ def _score_row(est: WifiEstimate, truth_pos, truth_floor, penalty_m: float, *, p
     else:
         def mean(v, where=None):
             return _at_live_distances(v, *expected_at, where=where)
-    return {
+    row = {
         "params": params,
         "score": mean(per_scan),
         "mde_m": mean(err, ok),
         "floor_hit_rate": 1.0 - mean(miss.astype(float)),
         "failed_rate": 1.0 - mean(ok.astype(float)),
     }
+    if nominal is not None:
+        row.update({
+            "expected_score": mean(per_scan, nominal),
+            "expected_mde_m": mean(err, ok & nominal),
+            "expected_floor_hit_rate": 1.0 - mean(miss.astype(float), nominal),
+        })
+    return row
 
 
 def _at_live_distances(values, nearest_m, live_m, *, where=None, bins: int = 8) -> float:

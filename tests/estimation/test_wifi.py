@@ -264,7 +264,7 @@ def test_selection_picks_a_sensible_model_on_the_simulated_los_hall():
     site = seed001_site()
     model, report = select_wifi_knn(site["rss"], site["pos"], site["floors"],
                                     groups=site["rp"], rng=0)
-    assert report["n_groups"] == 44 and report["n_queries"] == site["rss"].shape[0]
+    assert report["n_queries"] == site["rss"].shape[0] and report["validation"] == "buffer"
     scores = [row["score"] for row in report["candidates"]]
     assert report["score"] == min(scores) and scores == sorted(scores)
     assert model.get_params()["n_neighbors"] == report["params"]["n_neighbors"]
@@ -282,9 +282,11 @@ def test_selection_rejects_bad_candidates():
     with pytest.raises(ValueError, match="Expected candidate keys"):
         select_wifi_knn(rss, pos, floors, candidates={"k": (1,)})
     with pytest.raises(ValueError, match="Expected 2 <= folds"):
-        select_wifi_knn(rss, pos, floors, folds=1)
+        select_wifi_knn(rss, pos, floors, validation="folds", folds=1)
     with pytest.raises(ValueError, match="Expected every candidate k"):
-        select_wifi_knn(rss, pos, floors, candidates={"n_neighbors": (29,)})
+        select_wifi_knn(rss, pos, floors, validation="folds", candidates={"n_neighbors": (29,)})
+    with pytest.raises(ValueError, match="Expected every candidate k"):
+        select_wifi_knn(rss, pos, floors, candidates={"n_neighbors": (30,)})
 
 
 def test_selected_model_meets_the_ujiindoorloc_targets():

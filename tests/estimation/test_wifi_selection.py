@@ -68,7 +68,7 @@ def test_selection_estimate_holds_on_a_one_scan_per_point_survey():
     assert old["score"] < 0.85 * old_test
     _, new = select_wifi_knn(data["rss"], data["pos"], data["floors"], groups=data["rp"], rng=0)
     new_test = _test_score(data, new["params"])
-    assert abs(new["score"] / new_test - 1.0) <= 0.10
+    assert abs(new["expected_score"] / new_test - 1.0) <= 0.10
     best = min(r["score"] for r in score_wifi_grid(data["rss"], data["pos"], data["floors"], data["test_rss"],
                                                    data["test_pos"], data["test_floors"]))
     assert new_test <= 1.05 * best
@@ -114,4 +114,4 @@ def test_ujiindoorloc_building_selection_is_test_like():
     chosen = next(r for r in rows if r["params"] == report["params"])
     best = min(r["score"] for r in rows)
     assert chosen["score"] <= 1.05 * best
-    assert abs(report["score"] / chosen["score"] - 1.0) <= 0.25
+    assert abs(report["expected_score"] / chosen["score"] - 1.0) <= 0.10

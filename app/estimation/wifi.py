@@ -32,8 +32,11 @@ Hierarchy (optional): ``floor_neighbors`` neighbours vote the floor (and, with
 WkNN of the ``n_neighbors`` nearest fingerprints *on that floor* among them.
 
 Model selection: :func:`select_wifi_knn` picks k, metric, representation and weighting
-for one site by grouped cross-validation on its survey (METHODS.md: "choose them per site
-from the survey").
+for one site by a test-like validation on its survey (METHODS.md: "choose them per site
+from the survey"): validation scans meet the survey only beyond a buffer, carry another
+device's offset, and their errors are read at the distances live scans stand from the
+survey (issue 10 item 5; grouped K-fold by cells, reference points and walks remains as
+``validation="folds"``). :func:`score_wifi_grid` scores every fixed setting on a test set.
 """
 
 from __future__ import annotations

@@ -246,12 +246,16 @@ def test_selection_folds_keep_a_reference_point_on_one_side():
     rss, pos, floors = make_survey(n_fp=60, seed=8)
     rss_rep, pos_rep = np.repeat(rss, 5, axis=0), np.repeat(pos, 5, axis=0)
     rp = np.repeat(np.arange(60), 5)
-    _, report = select_wifi_knn(rss_rep, pos_rep, np.repeat(floors, 5), groups=rp,
-                                candidates={"n_neighbors": (1, 3)}, rng=0)
+    _, report = select_wifi_knn(rss_rep, pos_rep, np.repeat(floors, 5), groups=rp, validation="folds",
+                                cell_m=1e-3, candidates={"n_neighbors": (1, 3)}, rng=0)
     assert min(row["mde_m"] for row in report["candidates"]) > 5.0
-    _, derived = select_wifi_knn(rss_rep, pos_rep, np.repeat(floors, 5),
+    _, derived = select_wifi_knn(rss_rep, pos_rep, np.repeat(floors, 5), validation="folds", cell_m=1e-3,
                                  candidates={"n_neighbors": (1, 3)}, rng=0)
     assert derived["n_groups"] == 60  # same floor and position = one RP
+    # The buffered validation never meets a scan's twins beyond its share without a buffer.
+    _, buffered = select_wifi_knn(rss_rep, pos_rep, np.repeat(floors, 5), groups=rp,
+                                  candidates={"n_neighbors": (1, 3)}, rng=0)
+    assert min(row["mde_m"] for row in buffered["candidates"]) > 1.0
 
 
 def test_selection_picks_a_sensible_model_on_the_simulated_los_hall():
@@ -260,7 +264,7 @@ def test_selection_picks_a_sensible_model_on_the_simulated_los_hall():
     site = seed001_site()
     model, report = select_wifi_knn(site["rss"], site["pos"], site["floors"],
                                     groups=site["rp"], rng=0)
-    assert report["n_groups"] == 44 and report["n_queries"] == site["rss"].shape[0]
+    assert report["n_queries"] == site["rss"].shape[0] and report["validation"] == "buffer"
     scores = [row["score"] for row in report["candidates"]]
     assert report["score"] == min(scores) and scores == sorted(scores)
     assert model.get_params()["n_neighbors"] == report["params"]["n_neighbors"]
@@ -278,9 +282,11 @@ def test_selection_rejects_bad_candidates():
     with pytest.raises(ValueError, match="Expected candidate keys"):
         select_wifi_knn(rss, pos, floors, candidates={"k": (1,)})
     with pytest.raises(ValueError, match="Expected 2 <= folds"):
-        select_wifi_knn(rss, pos, floors, folds=1)
+        select_wifi_knn(rss, pos, floors, validation="folds", folds=1)
     with pytest.raises(ValueError, match="Expected every candidate k"):
-        select_wifi_knn(rss, pos, floors, candidates={"n_neighbors": (29,)})
+        select_wifi_knn(rss, pos, floors, validation="folds", candidates={"n_neighbors": (29,)})
+    with pytest.raises(ValueError, match="Expected every candidate k"):
+        select_wifi_knn(rss, pos, floors, candidates={"n_neighbors": (30,)})
 
 
 def test_selected_model_meets_the_ujiindoorloc_targets():

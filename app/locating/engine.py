@@ -44,7 +44,7 @@ from app.estimation.geometry import distance_to_polygon_m
 from app.estimation.los_classifiers import DiagnosticsClassifier, NlosBiasModel, WindowStatisticsSvm
 from app.estimation.methods import ESTIMATORS, METHODS, NLOS_CLASSIFIERS, build
 from app.estimation.nlos import DEFAULT_POWER_THRESHOLD_DB, nlos_from_power
-from app.estimation.ranging_noise import UNKNOWN_SIGMA_M, RangingNoise
+from app.estimation.ranging_noise import RangingNoise
 from app.estimation.tracking import PositionTracker, TrackerSettings
 from app.locating.reports import Fix, Report, UwbReport, WifiScanReport, ZoneEvent
 from app.locating.site_model import FloorModel, SiteModel
@@ -535,7 +535,7 @@ class MethodEngine:
         """Segments ``(start, stop, sigma_m)`` of the floor's rows: the ranging sigma
         estimated from the residuals of the floor's earlier redundant fixes, in blocks
         counted in reports (:meth:`~app.estimation.ranging_noise.RangingNoise.feed`);
-        ``UNKNOWN_SIGMA_M`` (or the setting, if larger) until enough are in; None (the
+        the setting (LOCUS_RANGE_SIGMA_M) until enough are in; None (the
         setting) with LOCUS_RANGE_SIGMA_ESTIMATE off."""
         if not self.settings.range_sigma_estimate:
             return [(0, ranges_m.shape[0], None)]
@@ -553,8 +553,11 @@ class MethodEngine:
         model.ranging_noise[floor.id] = noise  # what GET .../models shows
         power_nlos, _ = nlos_from_power(rx_dbm, fp_dbm, threshold_db=self.settings.nlos_power_threshold_db)
         segments = noise.feed(floor.anchor_positions_m, ranges_m, tag_height_m=heights, exclude=power_nlos)
-        # No estimate yet: the noisiest common hardware's sigma, not a guess that may be 4x low.
-        cold = max(self.settings.range_sigma_m, UNKNOWN_SIGMA_M)
+        # No estimate yet (a floor's first reports): the configured LOCUS_RANGE_SIGMA_M. The
+        # noisiest common hardware's sigma (UNKNOWN_SIGMA_M) would claim honest accuracies for
+        # those few reports, but the tracker, tuned with the configured sigma, then lags a
+        # walking tag and gates its exact fixes.
+        cold = self.settings.range_sigma_m
         return [(start, stop, cold if sigma is None else sigma) for start, stop, sigma in segments]
 
     def _online_updates(self, model: SiteModel) -> bool:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import os
 import shutil
 import time
@@ -1104,6 +1105,8 @@ def test_status_shows_the_server_the_traffic_and_each_anchor(
     page.evaluate("window.locus.status.refresh()")
     rates = page.evaluate("[window.locus.status.reportRates.uwb, window.locus.status.fixRates.uwb]")
     assert rates[0] > 0 and rates[1] > 0, rates
-    expect(page.get_by_test_id("status-fixes").first).to_contain_text("uwb")
+    # /metrics counts for the whole process, which other tests' servers share: uwb is one of the
+    # methods listed, not necessarily the first.
+    expect(page.get_by_test_id("status-fixes").filter(has_text=re.compile(r"·\s*uwb(?![_a-z])"))).to_have_count(1)
     page.screenshot(path=str(screenshot_dir / "status.png"), full_page=True)
     assert page_errors == []

@@ -92,15 +92,22 @@ def test_every_plot_is_a_png(flat, tmp_path):
         plot(flat[3], "pie")
 
 
-def test_efficacy_over_rest(client, site_id):
+def _surveyed_flat(client, site_id: str, *, density_per_m2: float, seed: int, scans_per_rp: int) -> list[dict]:
+    """The flat deployed as ``site_id`` and its simulated survey uploaded; the survey lines."""
     doc = scenarios.five_room_flat()
     doc["site"]["id"] = site_id
     doc["tags"] = []  # tag ids are global: another test's site holds the scenario's
-    lines = scenarios.survey_lines(doc, density_per_m2=20.0, rng=np.random.default_rng(2), scans_per_rp=3)
+    lines = scenarios.survey_lines(doc, density_per_m2=density_per_m2, rng=np.random.default_rng(seed),
+                                   scans_per_rp=scans_per_rp)
     assert client.put(f"/api/v1/sites/{site_id}/deployment", json=doc).status_code == 200
     body = "\n".join(__import__("json").dumps(line) for line in lines)
     assert client.post(f"/api/v1/sites/{site_id}/fingerprints", content=body,
                        headers={"content-type": "application/x-ndjson"}).status_code == 200
+    return lines
+
+
+def test_efficacy_over_rest(client, site_id):
+    lines = _surveyed_flat(client, site_id, density_per_m2=20.0, seed=2, scans_per_rp=3)
     figures = client.get(f"/api/v1/sites/{site_id}/efficacy", timeout=120).json()
     assert figures["survey_lines"]["uwb"] == sum(1 for l in lines if l["kind"] == "uwb_fingerprint")
     assert figures["wifi_holdout"]["mean_error_m"] > 0 and figures["warnings"]
@@ -113,14 +120,7 @@ def test_efficacy_over_rest(client, site_id):
 def test_locus_survey_efficacy_prints_the_figures_and_writes_the_plots(client, site_id, live_server, tmp_path, capsys):
     from app.cli import main
 
-    doc = scenarios.five_room_flat()
-    doc["site"]["id"] = site_id
-    doc["tags"] = []  # tag ids are global: another test's site holds the scenario's
-    lines = scenarios.survey_lines(doc, density_per_m2=10.0, rng=np.random.default_rng(5), scans_per_rp=2)
-    assert client.put(f"/api/v1/sites/{site_id}/deployment", json=doc).status_code == 200
-    body = "\n".join(__import__("json").dumps(line) for line in lines)
-    assert client.post(f"/api/v1/sites/{site_id}/fingerprints", content=body,
-                       headers={"content-type": "application/x-ndjson"}).status_code == 200
+    _surveyed_flat(client, site_id, density_per_m2=10.0, seed=5, scans_per_rp=2)
     key = ["--key", live_server.admin_key] if live_server.admin_key else []
     assert main(["survey", "efficacy", site_id, "--url", live_server.base_url, "--plots", str(tmp_path), *key]) == 0
     out = capsys.readouterr().out

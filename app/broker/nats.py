@@ -41,7 +41,7 @@ def encode_reports(reports: Sequence[Report]) -> bytes:
     out = []
     for r in reports:
         if isinstance(r, UwbReport):
-            out.append({"k": "uwb", "id": r.id, "s": r.site_id, "t": r.tag_id, "ts": r.timestamp_s,
+            out.append({"k": "uwb", "id": r.id, "s": r.site_id, "t": r.tag_id, "ts": r.timestamp_s, "h": r.height_m,
                         "r": [[g.anchor_id, g.distance_m, g.rx_power_dbm, g.fp_power_dbm,
                                list(g.samples_m) if g.samples_m else None] for g in r.ranges]})
         else:
@@ -56,7 +56,7 @@ def decode_reports(data: bytes) -> list[Report]:
         if d["k"] == "uwb":
             out.append(UwbReport(d["s"], d["t"], d["ts"], tuple(
                 RangeReading(a, dist, rx, fp, tuple(samples) if samples else None)
-                for a, dist, rx, fp, samples in d["r"]), id=d["id"]))
+                for a, dist, rx, fp, samples in d["r"]), id=d["id"], height_m=d.get("h")))
         else:
             out.append(WifiScanReport(d["s"], d["t"], d["ts"], d["rss"], id=d["id"]))
     return out

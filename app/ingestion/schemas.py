@@ -111,6 +111,10 @@ class UwbReportIn(_Payload):
     seq: int | None = Field(default=None, ge=0, le=2**62)
     ranges: list[RangeIn] | None = Field(default=None, max_length=1000)
     distances_m: list[Annotated[float, Field(allow_inf_nan=False, ge=0.0)]] | None = Field(default=None, max_length=10_000)
+    height_m: float | None = Field(
+        default=None, ge=-10.0, le=100.0, allow_inf_nan=False,
+        description="The tag's height above its floor when the tag knows it (a drone's altimeter); otherwise "
+                    "the tag's height_m from the deployment, or LOCUS_DEFAULT_TAG_HEIGHT_M (CONTRACT §3, v2).")
 
     @model_validator(mode="after")
     def _one_form(self):

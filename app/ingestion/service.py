@@ -168,7 +168,8 @@ def readings_from_stored(ranges: list[dict] | None, distances_m: list[float] | N
 def uwb_report_from_row(row: dict, model: SiteModel) -> UwbReport:
     """The engine's report for a stored ``uwb_measurements`` row (as a dict of its columns)."""
     return UwbReport(model.site_id, row["tag_id"], datetime_to_epoch(row["timestamp"]),
-                     readings_from_stored(row["ranges"], row["distances_m"], model), id=row.get("id"))
+                     readings_from_stored(row["ranges"], row["distances_m"], model), id=row.get("id"),
+                     height_m=row.get("height_m"))
 
 
 def wifi_report_from_row(row: dict, model: SiteModel) -> WifiScanReport:
@@ -223,11 +224,11 @@ def uwb_reports(
         row = {
             "site_id": model.site_id, "tag_id": item.tag_id, "timestamp": epoch_to_datetime(timestamp_s),
             "gateway_id": item.gateway_id, "seq": item.seq, "ranges": stored_ranges,
-            "distances_m": item.distances_m,
+            "distances_m": item.distances_m, "height_m": item.height_m,
         }
         rows.append(row)
         reports.append(UwbReport(model.site_id, item.tag_id, timestamp_s,
-                                 readings_from_stored(stored_ranges, item.distances_m, model)))
+                                 readings_from_stored(stored_ranges, item.distances_m, model), height_m=item.height_m))
     return rows, reports, errors
 
 

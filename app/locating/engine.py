@@ -592,12 +592,19 @@ class MethodEngine:
                 max_per_zone=int(limit)))
 
     def _heights(self, model: SiteModel, batch: list) -> np.ndarray:
-        """(n,) each report's tag height: the deployment's, else LOCUS_DEFAULT_TAG_HEIGHT_M."""
+        """(n,) each report's tag height: the report's own (CONTRACT §3: an altimeter's), else
+        the deployment's for the tag, else LOCUS_DEFAULT_TAG_HEIGHT_M."""
         default = self.settings.default_tag_height_m
         if not model.tag_heights_m:
-            return np.full(len(batch), default)
-        get = model.tag_heights_m.get
-        return np.fromiter((get(r.tag_id, default) for r in batch), dtype=float, count=len(batch))
+            heights = np.full(len(batch), default)
+        else:
+            get = model.tag_heights_m.get
+            heights = np.fromiter((get(r.tag_id, default) for r in batch), dtype=float, count=len(batch))
+        for k, report in enumerate(batch):
+            own = getattr(report, "height_m", None)  # WiFi scans carry none
+            if own is not None:
+                heights[k] = own
+        return heights
 
     def _chain(self, model: SiteModel, floor_id: str, inputs: RangeBatch, *, raw_ranges: np.ndarray) -> Estimate:
         """The method's ranging estimators in turn, each on the rows the previous could not fix.
@@ -790,7 +797,8 @@ class MethodEngine:
         if range_items:
             anchors[is_range] = [model.floors[w[0]].anchor_positions_m[w[1]] for _, _, w in range_items]
             distances[is_range] = [r.distance_m for _, r, _ in range_items]
-            heights[is_range] = [model.tag_heights_m.get(reports[i].tag_id, self.settings.default_tag_height_m)
+            heights[is_range] = [reports[i].height_m if reports[i].height_m is not None else
+                                 model.tag_heights_m.get(reports[i].tag_id, self.settings.default_tag_height_m)
                                  for i, _, _ in range_items]
         tracker = self._trackers.get(model.site_id)
         if tracker is None:

@@ -27,6 +27,8 @@ class UwbReport:
     kind: ClassVar[str] = "uwb"
     # The stored report's row id (None outside the server, as in ``locus eval``).
     id: int | None = None
+    # The tag's own height above its floor when the report gives it (CONTRACT §3), else None.
+    height_m: float | None = None
 
     def with_id(self, report_id: int) -> UwbReport:
         return replace(self, id=report_id)

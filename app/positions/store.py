@@ -25,7 +25,7 @@ TABLES = {"uwb": UwbMeasurement, "wifi": WifiScan}
 _FROM_ROW = {"uwb": uwb_report_from_row, "wifi": wifi_report_from_row}
 _COLUMNS = {
     "uwb": (UwbMeasurement.id, UwbMeasurement.site_id, UwbMeasurement.tag_id, UwbMeasurement.timestamp,
-            UwbMeasurement.ranges, UwbMeasurement.distances_m),
+            UwbMeasurement.ranges, UwbMeasurement.distances_m, UwbMeasurement.height_m),
     "wifi": (WifiScan.id, WifiScan.site_id, WifiScan.tag_id, WifiScan.timestamp, WifiScan.rss),
 }
 

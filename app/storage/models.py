@@ -299,6 +299,8 @@ class UwbMeasurement(Base):
     seq: Mapped[int | None] = mapped_column(BigId)
     ranges: Mapped[list | None] = mapped_column(JSON)
     distances_m: Mapped[list | None] = mapped_column(JSON)
+    # The tag's own height above its floor, when the report gave it (CONTRACT §3).
+    height_m: Mapped[float | None] = mapped_column(Float)
     # Set in the transaction that stores the report's fix (or finds it gives none): a report
     # acknowledged but never located (a crash, an outage) is one with located_at NULL.
     located_at: Mapped[datetime | None] = mapped_column()

@@ -176,3 +176,25 @@ def test_ranges_may_carry_twr_intervals_instead_of_a_distance(client, live_serve
     both = json.loads(json.dumps(report))
     both["ranges"][0]["distance_m"] = 3.0
     assert client.post("/api/v1/measurements/uwb", json=both).status_code == 422
+
+
+def test_a_reports_own_height_is_stored_and_located_with(client, live_server, doc):
+    """CONTRACT §3 (v2): a UWB report may carry the tag's height (an altimeter's); it is used
+    instead of the deployment's tag height, kept with the stored report, and checked."""
+    tag = doc["tags"][0]["id"]
+    # Exact ranges from a tag flying at 2.6 m; the deployment says the tag is at 1.0 m.
+    ranges = ranges_for(doc, 3.0, 4.0, z_m=2.6)
+    assert client.post("/api/v1/measurements/uwb", json={"tag_id": tag, "timestamp": 1000.0, "ranges": ranges,
+                                                         "height_m": 2.6}).status_code == 202
+    drain(live_server)
+    fix = client.get(f"/api/v1/tags/{tag}/position").json()
+    assert math.hypot(fix["x_m"] - 3.0, fix["y_m"] - 4.0) < 1e-3 and fix["z_m"] == pytest.approx(2.6)
+    # Without height_m the deployment's 1.0 m serves again.
+    assert client.post("/api/v1/measurements/uwb", json={"tag_id": tag, "timestamp": 1001.0,
+                                                         "ranges": ranges}).status_code == 202
+    drain(live_server)
+    assert client.get(f"/api/v1/tags/{tag}/position").json()["z_m"] == pytest.approx(1.0)
+    for bad in (True, "high", 1e9, float("nan")):
+        body = json.dumps({"tag_id": tag, "timestamp": 1002.0, "ranges": ranges, "height_m": bad}, allow_nan=True)
+        r = client.post("/api/v1/measurements/uwb", content=body, headers={"content-type": "application/json"})
+        assert r.status_code == 422 and "height_m" in r.text, (bad, r.text)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Path, Query, Request, Response
@@ -163,7 +164,7 @@ for _name in ("pause", "resume", "stop"):
 
 efficacy_router = APIRouter(prefix="/api/v1/sites/{site_id}/efficacy", tags=["survey"])
 _EFFICACY_CACHE: dict[str, tuple[int, dict]] = {}  # site id -> (site version, figures), per worker
-_EFFICACY_LOCK = __import__("threading").Lock()
+_EFFICACY_LOCK = threading.Lock()
 
 
 def _efficacy(services, site_id: str) -> dict:

@@ -26,13 +26,20 @@ def _headline(figures: dict) -> str:
     return "; ".join(parts) or "-"
 
 
-def cmd_versions(args: argparse.Namespace) -> int:
+def _ask(args: argparse.Namespace, command: str, method: str, path: str, **kwargs):
+    """The server's JSON answer, or None after one line on stderr naming ``command``."""
     with Client(args.url, args.key) as client:
         try:
-            rows = client.get(f"/api/v1/sites/{args.site_id}/models/versions")
+            return client.request(method, path, **kwargs).json()
         except ApiError as exc:
-            print(f"locus model versions: {exc}", file=sys.stderr)
-            return 2
+            print(f"locus model {command}: {exc}", file=sys.stderr)
+            return None
+
+
+def cmd_versions(args: argparse.Namespace) -> int:
+    rows = _ask(args, "versions", "GET", f"/api/v1/sites/{args.site_id}/models/versions")
+    if rows is None:
+        return 2
     if args.json:
         print(json.dumps(rows))
         return 0
@@ -48,12 +55,10 @@ def cmd_versions(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    with Client(args.url, args.key) as client:
-        try:
-            diff = client.get(f"/api/v1/sites/{args.site_id}/models/compare", params={"a": args.a, "b": args.b})
-        except ApiError as exc:
-            print(f"locus model compare: {exc}", file=sys.stderr)
-            return 2
+    diff = _ask(args, "compare", "GET", f"/api/v1/sites/{args.site_id}/models/compare",
+                params={"a": args.a, "b": args.b})
+    if diff is None:
+        return 2
     if args.json:
         print(json.dumps(diff))
         return 0
@@ -66,12 +71,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_restore(args: argparse.Namespace) -> int:
-    with Client(args.url, args.key) as client:
-        try:
-            row = client.post(f"/api/v1/sites/{args.site_id}/models/versions/{args.number}/restore")
-        except ApiError as exc:
-            print(f"locus model restore: {exc}", file=sys.stderr)
-            return 2
+    row = _ask(args, "restore", "POST", f"/api/v1/sites/{args.site_id}/models/versions/{args.number}/restore")
+    if row is None:
+        return 2
     print(json.dumps(row) if args.json else
           f"site {args.site_id}: model version {row['number']} is live again (fitted {row['fitted_at']})")
     return 0

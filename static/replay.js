@@ -100,7 +100,8 @@ export function createReplay(ctx) {
       for (const tagId of tags.length ? tags : [null]) {
         let cursor = null;
         do {
-          const q = new URLSearchParams({ site_id: ctx.siteId, from: String(fromS), to: String(toS), limit: String(PAGE_LIMIT) });
+          // The fields hold whole seconds: "to 12:00:05" means through the end of that second.
+          const q = new URLSearchParams({ site_id: ctx.siteId, from: String(fromS), to: String(toS + 0.999999), limit: String(PAGE_LIMIT) });
           if (tagId) q.set("tag_id", tagId);
           if (cursor) q.set("cursor", cursor);
           const page = await getJSON(`/api/v1/positions?${q}`);

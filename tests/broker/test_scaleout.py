@@ -104,7 +104,8 @@ def test_a_tag_posted_round_robin_to_two_ingesters_is_located_by_one_tracker(ins
     assert len(fixes) == len(reports) and set(fixes.values()) == {1}
     for k in (0, 1):  # every process's websocket clients see every fix and every event
         seen = sorted(p["timestamp"] for f in frames[k] if f["type"] == "positions" for p in f["positions"])
-        assert seen == sorted(r["timestamp"] for r in reports), k
+        # timestamps are kept to the microsecond (the database column), not to the last bit of a float
+        assert seen == pytest.approx(sorted(r["timestamp"] for r in reports), abs=1e-6), k
         events = [(f["event"], f["zone_id"]) for f in frames[k] if f["type"] == "zone_event"]
         assert events == [("enter", "west"), ("exit", "west"), ("enter", "east"), ("exit", "east"),
                           ("enter", "west")], k

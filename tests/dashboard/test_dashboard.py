@@ -881,6 +881,14 @@ def test_replay_shows_the_stored_track(page: Page, page_errors: list[str], live_
     assert page.evaluate("window.locus.replay.fixes") == len(stored)
     expect(page.locator(f'[data-testid="replay-track"][data-tag-id="{tag_id}"]')).to_contain_text(str(len(stored)))
 
+    # "To" holds whole seconds and means the end of that second: a range ending on the last fix's
+    # second still holds the last fix, whatever its fraction.
+    page.evaluate("""(s) => { const d = new Date(Math.floor(s) * 1000), p = (n) => String(n).padStart(2, '0');
+        document.getElementById('replay-to').value = `${d.getFullYear()}-${p(d.getMonth() + 1)}-${p(d.getDate())}` +
+          `T${p(d.getHours())}:${p(d.getMinutes())}:${p(d.getSeconds())}`; }""", stored[-1]["timestamp"])
+    page.get_by_test_id("replay-load").click()
+    expect(page.get_by_test_id("replay-status")).to_contain_text(f"{len(stored)} fixes", timeout=WAIT_MS)
+
     # At the start the tag stands where its first fix put it; at the end, where the last did.
     shown = lambda: page.evaluate("window.locus.replay.shown")  # noqa: E731
     page.wait_for_function("() => window.locus.replay.shown.length === 1")

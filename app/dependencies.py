@@ -11,7 +11,9 @@ from sqlalchemy.orm import Session
 from app.services import Services
 
 
-def get_services(request: Request = None, websocket: WebSocket = None) -> Services:  # type: ignore[assignment]
+# async although it awaits nothing: FastAPI runs a plain ``def`` dependency on the threadpool,
+# a thread hop on every request for one attribute read.
+async def get_services(request: Request = None, websocket: WebSocket = None) -> Services:  # type: ignore[assignment]
     connection = request if request is not None else websocket
     return connection.app.state.services
 

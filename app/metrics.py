@@ -76,13 +76,38 @@ def exposition() -> tuple[bytes, str]:
 
 def total(name: str, **labels: str) -> float:
     """The installation's sum of one metric's samples (for health and readiness): counters by
-    their ``_total`` sample, gauges by value, with every given label matching."""
+    their ``_total`` sample, gauges by value, with every given label matching.
+
+    One process reads just that metric (a registry-wide collect also samples the process
+    collector's /proc files: most of a health request's time). Several workers must read every
+    worker's files; that read is shared by the calls of the next :data:`SHARED_READ_S`."""
+    if MULTIPROCESS:
+        families = _multiprocess_families()
+    else:
+        families = _METRICS[name].collect() if name in _METRICS else []
     value = 0.0
-    for family in _registry().collect():
+    for family in families:
         for sample in family.samples:
             if sample.name in (name, f"{name}_total") and all(sample.labels.get(k) == v for k, v in labels.items()):
                 value += sample.value
     return value
+
+
+SHARED_READ_S = 0.2
+_METRICS = {m._name: m for m in list(globals().values()) if isinstance(m, (Counter, Gauge, Histogram))}
+_shared_read: tuple[float, list] = (float("-inf"), [])
+
+
+def _multiprocess_families() -> list:
+    global _shared_read
+    import time
+
+    at, families = _shared_read
+    now = time.monotonic()
+    if now - at >= SHARED_READ_S:
+        families = list(_registry().collect())
+        _shared_read = (now, families)
+    return families
 
 
 def reset_process_files() -> None:

@@ -11,6 +11,10 @@ one batched ``solve_ranges``). The ratio engine / solver is what the engine's ow
 (reports to arrays, floors, per-tag state, tracking, zones, fixes) leaves of the core's
 speed. Steady state: each run's engine has located the tags' previous 10,000 reports first.
 Each figure is the median of ``--repeats`` runs; nothing asserts on them.
+
+``one_per_call``: the same engine and estimator given one report per call (50 tags), the
+locator's batch when reports arrive one at a time and nothing else waits: milliseconds per
+call for each, and their ratio. Here fixed per-call work counts, not per-report work.
 """
 
 from __future__ import annotations
@@ -100,13 +104,46 @@ def bench(method: str, n_reports: int, repeats: int) -> dict:
             "ratio": round(engine_rate / solver_rate, 3), "fixes": fixes, "n_reports": n_reports}
 
 
+def bench_one_per_call(method: str, n_reports: int, repeats: int) -> dict:
+    """One report per call, as a gateway posting one report per request makes the locator
+    call the engine when nothing else waits: the engine's and the estimator's cost per call,
+    where fixed per-call work (not per report) is what counts."""
+    model = SiteModel.from_deployment(deployment())
+    reports, arrays = simulate(2 * n_reports, n_tags=50)
+    warm, timed = reports[:n_reports], reports[n_reports:]
+    settings = EngineSettings(method=method)
+    solver = build("uwb", settings.estimator_settings()).fit(model.floor_survey(model.floors["f0"], [],
+                                                                                 tag_height_m=1.0))
+    engine_s, solver_s = [], []
+    for _ in range(repeats):
+        engine = Engine(lambda site_id: model, settings)
+        engine.locate(warm)
+        t_engine = t_solver = 0.0
+        for i, report in enumerate(timed):
+            t0 = time.perf_counter()
+            engine.locate([report])
+            t1 = time.perf_counter()
+            solver.predict(arrays.take(slice(n_reports + i, n_reports + i + 1)))
+            t_engine, t_solver = t_engine + t1 - t0, t_solver + time.perf_counter() - t1
+        engine_s.append(t_engine)
+        solver_s.append(t_solver)
+    engine_ms = 1000 * float(np.median(engine_s)) / n_reports
+    solver_ms = 1000 * float(np.median(solver_s)) / n_reports
+    return {"engine_ms_per_call": round(engine_ms, 3), "solver_ms_per_call": round(solver_ms, 3),
+            "ratio": round(solver_ms / engine_ms, 3), "n_calls": n_reports}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--reports", type=int, default=10_000)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--one-per-call", type=int, default=500, help="reports located one per call (0: skip)")
     args = parser.parse_args(argv)
     result = {method: bench(method, args.reports, args.repeats) for method in ("auto", "uwb")}
+    if args.one_per_call:
+        for method in ("auto", "uwb"):
+            result[method]["one_per_call"] = bench_one_per_call(method, args.one_per_call, args.repeats)
     if args.json:
         print(json.dumps(result))
     else:

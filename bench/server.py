@@ -11,18 +11,28 @@ run, per database:
 - ``fanout``: the same latency with ``--fanout`` more websocket clients subscribed;
 - ``rss_mb``: the server's resident memory at start and end;
 - ``health_requests_per_s``: the HTTP floor, GET /api/v1/health from the same 8 clients, so the
-  single-report figure reads as a ratio against what the server does for an empty request.
+  single-report figure reads as a ratio against what the server does for an empty request;
+- ``server_cpu_ms``: the server's CPU time (every worker process) per report in the batched and
+  single phases and per health request: what the server itself spends, apart from the clients
+  that share the machine.
+
+Each figure is the median of ``--repeats`` runs (a fresh server and database each). With
+``--workers N`` the server runs N worker processes, their fixes fanned out through the Redis at
+``--redis-url`` (every worker's websocket clients see every fix).
 
 Prints one JSON object ({"sqlite": {...}, "postgresql": {...}}; PostgreSQL is skipped when
 ``--postgres-url`` is unreachable).
 
     python bench/server.py --json [--postgres-url URL] [--seconds 8] [--rate 1000] [--fanout 100]
+                                  [--workers 1] [--repeats 3]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import statistics
 import sys
 import threading
 import time
@@ -40,11 +50,46 @@ from tests.factories import square_room_deployment, uwb_report  # noqa: E402
 POSTGRES_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 
 
+def _tree(pid: int) -> list[int]:
+    """``pid`` and its descendants (a server's worker processes)."""
+    parents: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        parents.setdefault(int(fields[1]), []).append(int(stat.parent.name))
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        todo += parents.get(p, [])
+    return out
+
+
 def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return round(int(line.split()[1]) / 1024, 1)
-    return float("nan")
+    """Resident memory of the server, its workers included."""
+    total_kb = 0
+    for p in _tree(pid):
+        try:
+            for line in Path(f"/proc/{p}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    total_kb += int(line.split()[1])
+        except OSError:
+            pass
+    return round(total_kb / 1024, 1)
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of the server and its workers so far."""
+    ticks = 0
+    for p in _tree(pid):
+        try:
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        ticks += int(fields[11]) + int(fields[12])
+    return ticks / os.sysconf("SC_CLK_TCK")
 
 
 class FixCounter:
@@ -110,10 +155,12 @@ def throughput(server: BenchServer, doc: dict, site: str, counter: FixCounter, *
     if per_body == 1:
         bodies = [b[0] for b in bodies]
     before = counter.count
-    started = time.perf_counter()
+    started, cpu_before = time.perf_counter(), cpu_s(server.pid)
     _post_all(server.base_url, server.headers, bodies, clients)
     counter.wait_for(before + reports)
-    return round((counter.count - before) / (time.perf_counter() - started), 1)
+    done = counter.count - before
+    return (round(done / (time.perf_counter() - started), 1),
+            round(1000 * (cpu_s(server.pid) - cpu_before) / max(done, 1), 3))
 
 
 def latency(server: BenchServer, doc: dict, site: str, counter: FixCounter, *, rate: float, seconds: float,
@@ -158,20 +205,23 @@ def latency(server: BenchServer, doc: dict, site: str, counter: FixCounter, *, r
             "p99": round(float(np.percentile(ms, 99)), 2), "samples": int(ms.size), "at_reports_per_s": rate}
 
 
-def health_per_s(server: BenchServer, clients: int = 8, n: int = 400) -> float:
+def health_per_s(server: BenchServer, clients: int = 8, n: int = 2000) -> tuple[float, float]:
     def run(_):
         with httpx.Client(base_url=server.base_url, headers=server.headers, timeout=30) as c:
             for _ in range(n // clients):
                 c.get("/api/v1/health")
 
-    started = time.perf_counter()
+    started, cpu_before = time.perf_counter(), cpu_s(server.pid)
     with ThreadPoolExecutor(clients) as pool:
         list(pool.map(run, range(clients)))
-    return round(n / (time.perf_counter() - started), 1)
+    return round(n / (time.perf_counter() - started), 1), round(1000 * (cpu_s(server.pid) - cpu_before) / n, 3)
 
 
 def one_database(database_url: str | None, args) -> dict:
-    with BenchServer(database_url) as server:
+    env = {}
+    if args.workers > 1:
+        env = {"LOCUS_REDIS_URL": args.redis_url, "LOCUS_NAMESPACE": f"bench{os.getpid()}x{time.time_ns() % 10**6}"}
+    with BenchServer(database_url, workers=args.workers, env=env) as server:
         site = f"bench-{int(time.time())}"
         doc = square_room_deployment(site, tag_ids=())
         httpx.put(f"{server.base_url}/api/v1/sites/{site}/deployment", json=doc, headers=server.headers,
@@ -180,11 +230,16 @@ def one_database(database_url: str | None, args) -> dict:
         counter = FixCounter(ws_url)
         start_rss = rss_mb(server.pid)
         out = {"database": (database_url or "sqlite").split(":")[0].split("+")[0]}
-        out["batched"] = {"reports_per_s": throughput(server, doc, site, counter, reports=args.reports, per_body=200,
-                                                      clients=4, t0=1_000.0), "per_post": 200, "clients": 4}
-        out["single"] = {"reports_per_s": throughput(server, doc, site, counter, reports=args.single_reports,
-                                                     per_body=1, clients=8, t0=100_000.0), "per_post": 1, "clients": 8}
-        out["health_requests_per_s"] = health_per_s(server)
+        out["workers"] = args.workers
+        batched, batched_cpu = throughput(server, doc, site, counter, reports=args.reports, per_body=200, clients=4,
+                                          t0=1_000.0)
+        out["batched"] = {"reports_per_s": batched, "per_post": 200, "clients": 4}
+        single, single_cpu = throughput(server, doc, site, counter, reports=args.single_reports, per_body=1, clients=8,
+                                        t0=100_000.0)
+        out["single"] = {"reports_per_s": single, "per_post": 1, "clients": 8}
+        out["health_requests_per_s"], health_cpu = health_per_s(server)
+        out["server_cpu_ms"] = {"per_batched_report": batched_cpu, "per_single_report": single_cpu,
+                                "per_health_request": health_cpu}
         out["latency_ms"] = latency(server, doc, site, counter, rate=args.rate, seconds=args.seconds, t0=200_000.0)
         idle = [connect(ws_url, max_size=None, legacy=True) for _ in range(args.fanout)]
         try:
@@ -201,6 +256,19 @@ def one_database(database_url: str | None, args) -> dict:
         return out
 
 
+def median_of(runs: list[dict]) -> dict:
+    """The runs' figures, each number the median over the runs (``repeats`` says how many)."""
+    def merge(values):
+        first = values[0]
+        if isinstance(first, dict):
+            return {k: merge([v[k] for v in values]) for k in first}
+        if isinstance(first, (int, float)) and not isinstance(first, bool):
+            return round(statistics.median(values), 3)
+        return first
+
+    return {**merge(runs), "repeats": len(runs)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--postgres-url", default=POSTGRES_URL)
@@ -210,18 +278,21 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=8.0, help="length of each latency phase")
     parser.add_argument("--fanout", type=int, default=100, help="extra websocket clients in the fan-out phase")
     parser.add_argument("--only", choices=("sqlite", "postgresql"), default=None)
+    parser.add_argument("--workers", type=int, default=1, help="server worker processes (more than 1: Redis fan-out)")
+    parser.add_argument("--redis-url", default="redis://127.0.0.1:6379/0")
+    parser.add_argument("--repeats", type=int, default=3, help="runs per database; every figure is their median")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     results = {}
     if args.only != "postgresql":
-        results["sqlite"] = one_database(None, args)
+        results["sqlite"] = median_of([one_database(None, args) for _ in range(args.repeats)])
     if args.only != "sqlite":
         try:
-            url = fresh_postgres_schema(args.postgres_url)
+            urls = [fresh_postgres_schema(args.postgres_url) for _ in range(args.repeats)]
         except Exception as exc:  # no PostgreSQL here: say so, keep the SQLite figures
             results["postgresql"] = {"skipped": f"{type(exc).__name__}: {exc}"}
         else:
-            results["postgresql"] = one_database(url, args)
+            results["postgresql"] = median_of([one_database(url, args) for url in urls])
     print(json.dumps(results) if args.json else json.dumps(results, indent=2))
 
 

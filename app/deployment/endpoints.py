@@ -45,7 +45,7 @@ READ = errors_for(401, 403, 404, 422, 503)
 WRITE = errors_for(400, 401, 403, 404, 409, 412, 413, 415, 422, 503)
 
 
-def _collection(collection: Annotated[str, Path(
+async def _collection(collection: Annotated[str, Path(
         alias="collection", max_length=64, json_schema_extra={"enum": list(COLLECTIONS)},
         description="floors, anchors, wifi_aps, zones, reference_points or tags")]) -> str:
     if collection not in COLLECTIONS:

@@ -49,8 +49,13 @@ def insert_uwb(connection: Connection, rows: list[dict]) -> list[int | None]:
     if not rows:
         return []
     ids: list[int | None] = [None] * len(rows)
-    keyed = [i for i, r in enumerate(rows) if r["gateway_id"] is not None and r["seq"] is not None]
-    plain = [i for i, r in enumerate(rows) if r["gateway_id"] is None or r["seq"] is None]
+    keyed, plain, seen = [], [], set()
+    for i, r in enumerate(rows):
+        if r["gateway_id"] is None or r["seq"] is None:
+            plain.append(i)
+        elif (r["gateway_id"], r["seq"]) not in seen:  # a repeat within these rows is a duplicate too
+            seen.add((r["gateway_id"], r["seq"]))
+            keyed.append(i)
     statements = _statements(connection.dialect.name)
     if plain:
         for i, new_id in zip(plain, connection.execute(statements["uwb"], [rows[i] for i in plain]).scalars()):

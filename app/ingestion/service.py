@@ -11,6 +11,8 @@ located live.
 
 from __future__ import annotations
 
+import functools
+
 import threading
 import time
 from collections.abc import Callable
@@ -254,6 +256,32 @@ def wifi_reports(
     return rows, reports, ignored
 
 
+def _store_reports(table: str, connection, payloads: list[tuple[list[dict], dict[str, str], list]]) -> list:
+    """Several requests' reports of one ``table`` in one statement: (rows, new tags, captured
+    survey fingerprints) each; returns each request's row ids (None for a duplicate, also of
+    a report an earlier request of the same group carried)."""
+    from app.survey.sessions import store_fingerprints
+
+    new_tags: dict[str, str] = {}
+    rows: list[dict] = []
+    captured: list = []
+    for request_rows, request_tags, request_captured in payloads:
+        for tag_id, site_id in request_tags.items():
+            new_tags.setdefault(tag_id, site_id)  # the first registration wins, as it would alone
+        rows += request_rows
+        captured += request_captured
+    repository.register_tags(connection, new_tags)
+    ids = (repository.insert_uwb if table == "uwb" else repository.insert_wifi)(connection, rows)
+    fresh = [c for c, report_id in zip(captured, ids) if c is not None and report_id is not None]
+    if fresh:
+        store_fingerprints(connection, fresh)
+    out, start = [], 0
+    for request_rows, _, _ in payloads:
+        out.append(ids[start : start + len(request_rows)])
+        start += len(request_rows)
+    return out
+
+
 class Ingestion:
     """A request's reports validated and stored: ``uwb`` and ``wifi`` (from HTTP and MQTT)."""
 
@@ -266,25 +294,17 @@ class Ingestion:
         self.tags = TagSites(db, site_models)
         self.writer = writer
         self.surveys = SurveyCapture(db)
+        for table in ("uwb", "wifi"):
+            writer.merging(f"reports:{table}", functools.partial(_store_reports, table))
 
     def _store(self, table: str, rows: list[dict], new_tags: dict[str, str]) -> list[int | None]:
         """Store the rows (and the fingerprints of tags that are surveying, in the same
-        transaction); each row's id, None for a duplicate."""
-        from app.survey.sessions import store_fingerprints
-
+        transaction); each row's id, None for a duplicate. Requests waiting together are
+        stored together (:func:`_store_reports`)."""
         if not rows and not new_tags:
             return []
         captured = self.surveys.fingerprints(table, rows, self.site_models)
-
-        def apply(connection) -> list[int | None]:
-            repository.register_tags(connection, new_tags)
-            ids = (repository.insert_uwb if table == "uwb" else repository.insert_wifi)(connection, rows)
-            fresh = [c for c, report_id in zip(captured, ids) if c is not None and report_id is not None]
-            if fresh:
-                store_fingerprints(connection, fresh)
-            return ids
-
-        return self.writer.write(apply, size=len(rows))
+        return self.writer.write_merged(f"reports:{table}", (rows, new_tags, captured), size=len(rows))
 
     def _sites(self, items: list, *, many: bool, principal: Principal):
         known = self.tags.lookup({item.tag_id for item in items})

@@ -81,24 +81,11 @@ async def stream(websocket: WebSocket, services: ServicesDep):
             return
         site_id = principal.site_id
     subscription = services.hub.subscribe(site_id=site_id, floor=floor, tag_id=tag_id)
-    replies: asyncio.Queue[dict] = asyncio.Queue(maxsize=16)
 
     async def send() -> None:
         await websocket.send_json({"type": "hello", "filters": {"site_id": site_id, "floor": floor, "tag_id": tag_id}})
-        frame_task = asyncio.ensure_future(subscription.next_frame())
-        reply_task = asyncio.ensure_future(replies.get())
-        try:
-            while True:
-                done, _ = await asyncio.wait({frame_task, reply_task}, return_when=asyncio.FIRST_COMPLETED)
-                if reply_task in done:
-                    await websocket.send_json(reply_task.result())
-                    reply_task = asyncio.ensure_future(replies.get())
-                if frame_task in done:
-                    await websocket.send_json(frame_task.result())
-                    frame_task = asyncio.ensure_future(subscription.next_frame())
-        finally:
-            frame_task.cancel()
-            reply_task.cancel()
+        while True:
+            await websocket.send_text(await subscription.next_frame_text())
 
     async def receive() -> None:
         with contextlib.suppress(WebSocketDisconnect):
@@ -107,10 +94,8 @@ async def stream(websocket: WebSocket, services: ServicesDep):
                 if message["type"] == "websocket.disconnect":
                     return
                 text = message.get("text")
-                reply = _reply_to(text) if text is not None else {
-                    "type": "error", "field": "message", "message": "binary messages are not understood"}
-                if not replies.full():  # a client flooding us loses replies, never memory
-                    replies.put_nowait(reply)
+                subscription.reply(_reply_to(text) if text is not None else {
+                    "type": "error", "field": "message", "message": "binary messages are not understood"})
 
     tasks = [asyncio.create_task(send()), asyncio.create_task(receive())]
     try:

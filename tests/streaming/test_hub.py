@@ -79,3 +79,35 @@ def test_a_waiting_client_wakes_on_publish():
         assert frame["positions"][0]["timestamp"] == 1.0
 
     asyncio.run(scenario())
+
+
+def test_a_published_fix_is_encoded_once_however_many_subscribers(monkeypatch):
+    import app.streaming.hub as hub_module
+
+    encoded = []
+    real = hub_module.encode
+    monkeypatch.setattr(hub_module, "encode", lambda item: encoded.append(item) or real(item))
+
+    async def scenario():
+        hub = Hub()
+        subs = [hub.subscribe(site_id="s") for _ in range(50)]
+        hub.publish([fix(1, tag="a"), fix(2, tag="b")], [event(3)])
+        frames = [[await s.next_frame() for _ in range(s.pending_frames)] for s in subs]
+        assert len(encoded) == 3
+        for got in frames:
+            assert got == [{"type": "positions", "positions": [fix(1, tag="a"), fix(2, tag="b")]}, event(3)]
+
+    asyncio.run(scenario())
+
+
+def test_replies_go_first_and_a_flood_of_them_is_bounded():
+    async def scenario():
+        hub = Hub()
+        sub = hub.subscribe()
+        hub.publish([fix(1)], [])
+        kept = [sub.reply({"type": "pong", "n": i}) for i in range(20)]
+        assert kept == [True] * 16 + [False] * 4
+        frames = [await sub.next_frame() for _ in range(sub.pending_frames)]
+        assert [f["type"] for f in frames] == ["pong"] * 16 + ["positions"]
+
+    asyncio.run(scenario())

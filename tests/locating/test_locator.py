@@ -1,0 +1,103 @@
+"""The locator pipelines: a batch's fixes are stored while the next batch is located, yet the
+engine sees one batch at a time, fixes are stored and published in batch order, and ``drain``
+waits for the last store."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+
+from app.locating.engine import Engine, EngineSettings, LocateResult
+from app.locating.locator import Locator
+from app.locating.reports import RangeReading, UwbReport
+from app.locating.site_model import SiteModel
+from tests.factories import ranges_for, square_room_deployment
+
+STORE_S = 0.05
+
+
+class SlowStore:
+    """A ReportStore whose writes take ``STORE_S`` (a database round trip), recording when
+    each batch was stored."""
+
+    def __init__(self):
+        self.stored: list[tuple[list[float], float, float]] = []  # (timestamps, start, end)
+        self.lock = threading.Lock()
+        self.active = 0
+        self.overlapping_stores = 0
+
+    def store(self, batch, result: LocateResult) -> LocateResult:
+        with self.lock:
+            self.active += 1
+            self.overlapping_stores += self.active > 1
+        start = time.monotonic()
+        time.sleep(STORE_S)
+        with self.lock:
+            self.active -= 1
+        self.stored.append(([r.timestamp_s for r in batch], start, time.monotonic()))
+        return result
+
+    def newest_ids(self):
+        return {}
+
+    def unlocated(self, **_):
+        return []
+
+    def zone_states(self, tag_ids):
+        return {}
+
+
+class TimedEngine(Engine):
+    """The real engine, noting when each call ran and whether two ever ran at once."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.calls: list[tuple[float, float]] = []
+        self.concurrent = 0
+        self._running = threading.Lock()
+
+    def locate(self, batch):
+        if not self._running.acquire(blocking=False):
+            self.concurrent += 1
+            self._running.acquire()
+        try:
+            start = time.monotonic()
+            out = super().locate(batch)
+            self.calls.append((start, time.monotonic()))
+            return out
+        finally:
+            self._running.release()
+
+
+def test_batches_are_located_while_the_previous_one_is_stored_and_go_out_in_order():
+    doc = square_room_deployment("pipe")
+    model = SiteModel.from_deployment(doc)
+    engine = TimedEngine(lambda site_id: model, EngineSettings(method="uwb"))
+    store = SlowStore()
+    published: list[float] = []
+
+    async def publish(fixes, events):
+        published.extend(f["timestamp"] for f in fixes)
+
+    async def run():
+        locator = Locator(engine, reports=store, publish=publish)
+        locator.start()
+        for k in range(30):
+            ranges = tuple(RangeReading(r["anchor_id"], r["distance_m"]) for r in ranges_for(doc, 2.0 + 0.1 * k, 3.0))
+            await locator.submit([UwbReport("pipe", "pipe-t1", 100.0 + k, ranges)])
+            await asyncio.sleep(0.01)  # reports keep coming while a batch is stored
+        await asyncio.wait_for(locator.drain(), timeout=30)
+        done = len(store.stored)
+        await locator.stop()
+        return done
+
+    stored_at_drain = asyncio.run(run())
+    timestamps = [t for batch, _, _ in store.stored for t in batch]
+    assert timestamps == [100.0 + k for k in range(30)]  # every report stored once, in order
+    assert stored_at_drain == len(store.stored)  # drain waited for the last store
+    assert published == timestamps  # published in the order stored
+    assert engine.concurrent == 0 and store.overlapping_stores == 0
+    assert len(store.stored) >= 3
+    # Pipelined: some engine call ran while an earlier batch was being stored.
+    assert any(s0 < c0 < s1 for c0, _ in engine.calls for _, s0, s1 in store.stored)

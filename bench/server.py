@@ -241,7 +241,9 @@ def one_database(database_url: str | None, args) -> dict:
         out["server_cpu_ms"] = {"per_batched_report": batched_cpu, "per_single_report": single_cpu,
                                 "per_health_request": health_cpu}
         out["latency_ms"] = latency(server, doc, site, counter, rate=args.rate, seconds=args.seconds, t0=200_000.0)
-        idle = [connect(ws_url, max_size=None, legacy=True) for _ in range(args.fanout)]
+        # Idle readers: never read, never ping (a ping they cannot answer would only end them early).
+        idle = [connect(ws_url, max_size=None, legacy=True, ping_interval=None, close_timeout=1)
+                for _ in range(args.fanout)]
         try:
             fanned = latency(server, doc, site, counter, rate=args.rate, seconds=args.seconds, t0=400_000.0)
         finally:

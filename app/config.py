@@ -87,13 +87,16 @@ class Settings(BaseSettings):
                                   "(and its located survey) and use it in the NLOS residual screen and the covariances; "
                                   "false = LOCUS_RANGE_SIGMA_M everywhere.")
     nlos_power_threshold_db: float = Field(
-        default=4.0, description="rx_power_dbm - fp_power_dbm above this marks a range NLOS (83% right on real DW1000 data)."
+        default=4.0, description="rx_power_dbm - fp_power_dbm above this marks a range NLOS (83% right on the DW1000 "
+                                 "flat it was chosen on; 51-97% on simulated sites with other radios: see "
+                                 "LOCUS_NLOS_CLASSIFIER=adaptive)."
     )
     nlos_classifier: str = Field(
         default="rule",
-        description="rule (the power difference), diagnostics (the logistic model trained on real labelled ranges) "
-                    "or window_svm (seed 001's per-anchor SVMs on windows of samples_m, trained from the site's "
-                    "survey).",
+        description="rule (the power difference), diagnostics (the logistic model trained on real labelled ranges)"
+                    ", window_svm (seed 001's per-anchor SVMs on windows of samples_m, trained from the site's "
+                    "survey) or adaptive (the power difference with each floor's own threshold, fitted without "
+                    "labels on the ranges it has seen; LOCUS_NLOS_POWER_THRESHOLD_DB until then).",
     )
     nlos_weight: float = Field(default=0.1, gt=0.0, le=1.0, description="Weight of NLOS ranges when fewer than 3 are LOS.")
     max_distance_m: float = Field(default=300.0, gt=0.0, description="Distances above this are refused as absurd.")

@@ -340,7 +340,7 @@ def locate_uwb(
 
 # --------------------------------------------------------------------------- the methods
 
-NLOS_CLASSIFIERS = ("rule", "diagnostics", "window_svm")
+NLOS_CLASSIFIERS = ("rule", "diagnostics", "window_svm", "adaptive")
 
 
 class ScreenedUwb(_RangingMethod):
@@ -357,7 +357,10 @@ class ScreenedUwb(_RangingMethod):
         "diagnostics" (the logistic model on the powers and its learned NLOS excess
         subtracted; ``los_classifiers``) or "window_svm" (seed 001's SVMs: their P(NLOS)
         arrives in ``RangeBatch.nlos_probability`` and decides where finite, the rule
-        elsewhere). ``rule_only`` ignores "diagnostics".
+        elsewhere) or "adaptive" (the rule with the site's own threshold,
+        :mod:`app.estimation.nlos_calibration`: the engine fits it per floor on the ranges
+        it has seen and passes its 0/1 decisions in ``RangeBatch.nlos_probability``; without
+        them, the fixed rule). ``rule_only`` ignores "diagnostics".
     nlos_model : the document ``locus model train-nlos`` writes (``classifier`` and
         ``bias_correction``) for "diagnostics"; None = the shipped model.
     rule_only : Filtered_LSS: no down-weighting, labels "uwb" (LOS only) or "lss".

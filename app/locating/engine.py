@@ -44,6 +44,7 @@ from app.estimation.geometry import distance_to_polygon_m
 from app.estimation.los_classifiers import DiagnosticsClassifier, NlosBiasModel, WindowStatisticsSvm
 from app.estimation.methods import ESTIMATORS, METHODS, NLOS_CLASSIFIERS, build
 from app.estimation.nlos import DEFAULT_POWER_THRESHOLD_DB, nlos_from_power
+from app.estimation.nlos_calibration import PowerThresholdCalibration
 from app.estimation.ranging_noise import RangingNoise
 from app.estimation.tracking import PositionTracker, TrackerSettings
 from app.locating.reports import Fix, Report, UwbReport, WifiScanReport, ZoneEvent
@@ -74,10 +75,11 @@ class EngineSettings:
     pair_window_s: float = 1.0
     # None: chosen per site from its survey (``training.survey_tau``).
     selection_tau: float | None = None
-    # How ranges with diagnostics are judged: the rx - fp rule (hardware-agnostic), the
+    # How ranges with diagnostics are judged: the rx - fp rule (one threshold for every radio), the
     # logistic model trained on the Kolakowski ranges (better there, tied to that hardware),
-    # or seed 001's per-anchor SVMs on windows of ``samples_m`` (trained from the site's
-    # survey; ranges without a window fall back to the rule).
+    # seed 001's per-anchor SVMs on windows of ``samples_m`` (trained from the site's
+    # survey; ranges without a window fall back to the rule), or "adaptive": the rule with
+    # each floor's own threshold, fitted without labels on the ranges it has seen.
     nlos_classifier: str = "rule"
     # Parameters for "diagnostics" (the document `locus model train-nlos --out` writes); None
     # = the shipped model.
@@ -407,6 +409,9 @@ class MethodEngine:
         self._trained: dict[str, object] = {}  # the batch's snapshot of each site's models
         # Per (site, geometry, floor): the ranging sigma estimated from the fixes' residuals.
         self._noise: dict[tuple, RangingNoise] = {}
+        # Per (site, geometry, floor), for nlos_classifier "adaptive": the rx - fp threshold
+        # fitted on the floor's own unlabelled ranges (app.estimation.nlos_calibration).
+        self._thresholds: dict[tuple, PowerThresholdCalibration] = {}
 
     def state_counts(self) -> dict[str, int]:
         return {"tags": len(self._tags),
@@ -521,7 +526,11 @@ class MethodEngine:
             if use_windows:
                 p_window, r_f = self._windows(svm, model, floor, [batch[j] for j in local.tolist()], r_f)
             rx_f, fp_f, raw_f = rx_dbm[local][:, cols], fp_dbm[local][:, cols], ranges[local][:, cols]
-            for start, stop, sigma in self._range_sigma(model, floor, r_f, rx_f, fp_f, heights[local]):
+            power_nlos = None
+            if self.settings.nlos_classifier == "adaptive":
+                power_nlos, p_window = self._adaptive_screen(model, floor, rx_f, fp_f)
+            for start, stop, sigma in self._range_sigma(model, floor, r_f, rx_f, fp_f, heights[local],
+                                                        power_nlos=power_nlos):
                 seg = slice(start, stop)
                 inputs = RangeBatch(r_f[seg], rx_f[seg], fp_f[seg], heights[local][seg], p_window[seg], sigma)
                 est = self._chain(model, floor_id, inputs, raw_ranges=raw_f[seg])
@@ -531,7 +540,28 @@ class MethodEngine:
             if self._online_updates(model):
                 self._online(model, floor, index[local], raw_f, heights[local], rows)
 
-    def _range_sigma(self, model: SiteModel, floor: FloorModel, ranges_m, rx_dbm, fp_dbm, heights) -> list:
+    def _adaptive_screen(self, model: SiteModel, floor: FloorModel, rx_dbm, fp_dbm):
+        """``(is_nlos, p_nlos)`` of one floor batch by the floor's own rx - fp threshold,
+        fitted on the gaps of its earlier reports in blocks counted in reports
+        (:meth:`~app.estimation.nlos_calibration.PowerThresholdCalibration.feed`; the fixed
+        rule until a fit is accepted). ``p_nlos`` is 0/1, NaN without diagnostics."""
+        key = (model.site_id, model.geometry_key(), floor.id)
+        calibration = self._thresholds.get(key)
+        if calibration is None:
+            if len(self._thresholds) > 1024:  # old geometries
+                self._thresholds.clear()
+            calibration = self._thresholds[key] = PowerThresholdCalibration(
+                fallback_db=self.settings.nlos_power_threshold_db)
+        model.nlos_thresholds[floor.id] = calibration  # what GET .../models shows
+        gap = rx_dbm - fp_dbm
+        threshold = calibration.feed(gap)
+        has = np.isfinite(gap)
+        with np.errstate(invalid="ignore"):
+            is_nlos = has & (gap > threshold[:, None])
+        return is_nlos, np.where(has, is_nlos.astype(float), np.nan)
+
+    def _range_sigma(self, model: SiteModel, floor: FloorModel, ranges_m, rx_dbm, fp_dbm, heights, *,
+                     power_nlos=None) -> list:
         """Segments ``(start, stop, sigma_m)`` of the floor's rows: the ranging sigma
         estimated from the residuals of the floor's earlier redundant fixes, in blocks
         counted in reports (:meth:`~app.estimation.ranging_noise.RangingNoise.feed`);
@@ -551,7 +581,8 @@ class MethodEngine:
             noise.prior(survey)
             noise.prior_of = trained
         model.ranging_noise[floor.id] = noise  # what GET .../models shows
-        power_nlos, _ = nlos_from_power(rx_dbm, fp_dbm, threshold_db=self.settings.nlos_power_threshold_db)
+        if power_nlos is None:
+            power_nlos, _ = nlos_from_power(rx_dbm, fp_dbm, threshold_db=self.settings.nlos_power_threshold_db)
         segments = noise.feed(floor.anchor_positions_m, ranges_m, tag_height_m=heights, exclude=power_nlos)
         # No estimate yet (a floor's first reports): the configured LOCUS_RANGE_SIGMA_M. The
         # noisiest common hardware's sigma (UNKNOWN_SIGMA_M) would claim honest accuracies for

@@ -154,6 +154,8 @@ class SiteCache:
         out["site_version"] = model.version
         # Each floor's ranging sigma as this process's engine estimated it (issue 10 item 2).
         out["ranging"] = model.ranging_status()
+        if model.nlos_thresholds:  # nlos_classifier "adaptive" (issue 10 item 6)
+            out["nlos_threshold"] = model.nlos_threshold_status()
         return out
 
     def wait_trained(self, site_id: str, timeout_s: float | None = None) -> None:

@@ -77,6 +77,13 @@ class SiteModel:
     # Per floor, the ranging noise estimator the engine locating this site keeps
     # (:class:`app.estimation.ranging_noise.RangingNoise`), published here for the status.
     ranging_noise: dict = field(default_factory=dict)
+    # Per floor, the fitted rx - fp threshold of nlos_classifier "adaptive"
+    # (:class:`app.estimation.nlos_calibration.PowerThresholdCalibration`).
+    nlos_thresholds: dict = field(default_factory=dict)
+
+    def nlos_threshold_status(self) -> dict:
+        """Per floor: the adaptive classifier's threshold, whether it is the site's own fit, why."""
+        return {floor_id: c.fit_.to_dict() for floor_id, c in sorted(self.nlos_thresholds.items())}
 
     def ranging_status(self) -> dict:
         """Per floor: the estimated ranging sigma, how many residuals it rests on, its source."""

@@ -114,6 +114,13 @@ class UwbChannel:
     ``power_sigma_db`` noise on rx and ``los_gap_sigma_db`` / ``nlos_gap_sigma_db`` on the
     gap (1-3 dB under LOS, 6-15 dB behind 1-3 walls; the ``rx - fp > 4 dB`` rule is then
     right ~90% of the time, more than on real data, where METHODS.md reports 83%).
+
+    Radio (identity by default): what another chip or firmware reports for the same channel.
+    The reported gap is ``diag_gap_gain * gap + diag_gap_offset_db`` (first-path and total
+    power are estimated by different formulas, so their difference carries a chip's own
+    offset and scale), ``fp_noise_db`` adds Gaussian noise to the first-path power only
+    (a noisier first-path estimator), and ``power_offset_db`` shifts both powers (another
+    transmit power, antenna gain or absolute calibration).
     """
 
     los_sigma_m: float = 0.035
@@ -140,6 +147,10 @@ class UwbChannel:
     body_block_prob: float = 0.0
     body_excess_m: float = 0.3
     body_fp_loss_db: float = 6.0
+    diag_gap_gain: float = 1.0
+    diag_gap_offset_db: float = 0.0
+    fp_noise_db: float = 0.0
+    power_offset_db: float = 0.0
 
     def static_fields(self, tags_xy_m: np.ndarray, anchors_xy_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(n, m) static range bias (m, zero-mean, sigma ``static_bias_sigma_m``) and (n, m)
@@ -221,6 +232,13 @@ class UwbChannel:
             blocked = rng.random((n, m)) < self.body_block_prob
             ranges = ranges + blocked * rng.exponential(self.body_excess_m, (n, m))
             fp = fp - blocked * self.body_fp_loss_db
+        if (self.diag_gap_gain, self.diag_gap_offset_db, self.fp_noise_db, self.power_offset_db) != (1.0, 0.0, 0.0, 0.0):
+            # The radio's reporting; drawn after everything else, so identity radios keep their draws.
+            reported_gap = self.diag_gap_gain * (rx - fp) + self.diag_gap_offset_db
+            fp = rx - reported_gap
+            if self.fp_noise_db > 0.0:
+                fp = fp + self.fp_noise_db * rng.standard_normal((n, m))
+            rx, fp = rx + self.power_offset_db, fp + self.power_offset_db
         ranges = np.where(lost, np.nan, ranges)
         rx = np.where(lost, np.nan, rx)
         fp = np.where(lost, np.nan, fp)

@@ -220,3 +220,34 @@ def test_a_wild_range_is_left_out_and_two_give_no_fix_with_a_reason(doc, method)
     fix = result.fixes[0]
     assert math.hypot(fix.x_m - 3.0, fix.y_m - 6.0) < 0.05
     assert "A3" not in fix.anchors_used
+
+
+def offset_radio_reports(doc, n: int, *, seed: int, t0: float = 0.0):
+    """Reports from a radio whose LOS rx - fp reads ~5 dB (a +3 dB offset on the DW1000's
+    ~2 dB): in each, one random anchor is NLOS (0.8 m long, gap ~13 dB)."""
+    rng = np.random.default_rng(seed)
+    out, blocked = [], []
+    for i in range(n):
+        x, y = rng.uniform(1, 9, 2)
+        bad = f"A{rng.integers(1, 5)}"
+        readings = []
+        for r in ranges_for(doc, x, y, bias_m={bad: 0.8}):
+            g = rng.normal(13.0, 2.0) if r["anchor_id"] == bad else rng.normal(5.0, 0.7)
+            rx = -80.0 + rng.normal(0, 0.5)
+            readings.append(RangeReading(r["anchor_id"], r["distance_m"] + rng.normal(0, 0.03), rx, rx - g))
+        out.append(UwbReport(doc["site"]["id"], "t", t0 + 0.1 * i, tuple(readings)))
+        blocked.append(bad)
+    return out, blocked
+
+
+def test_the_adaptive_classifier_learns_an_offset_radio_that_the_fixed_rule_misreads(doc):
+    warm, _ = offset_radio_reports(doc, 300, seed=11)
+    test, blocked = offset_radio_reports(doc, 100, seed=12, t0=100.0)
+    found = {}
+    for classifier in ("rule", "adaptive"):
+        engine = engine_for(doc, method="uwb", fingerprints=False, nlos_classifier=classifier)
+        engine.locate(warm)
+        fixes = engine.locate(test).fixes
+        found[classifier] = np.mean([f.nlos_anchors == [b] for f, b in zip(fixes, blocked)])
+    assert found["rule"] < 0.1  # every range reads NLOS to the 4 dB rule
+    assert found["adaptive"] > 0.95, found

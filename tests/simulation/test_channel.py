@@ -209,3 +209,24 @@ def test_channels_without_people_or_static_bias_draw_as_before():
     a = UwbChannel().simulate(tags, anchors, walls, rng=np.random.default_rng(9))
     b = UwbChannel(body_excess_m=3.0, static_corr_m=7.0).simulate(tags, anchors, walls, rng=np.random.default_rng(9))
     np.testing.assert_array_equal(a.ranges_m, b.ranges_m)
+
+
+def test_a_radio_shifts_and_scales_the_reported_gap_and_identity_keeps_the_draws():
+    from dataclasses import replace
+
+    import numpy as np
+
+    from app.simulation.channel import UwbChannel
+
+    tags = np.array([[1.0, 1.0], [4.0, 2.0], [6.0, 5.0]])
+    anchors = np.array([[0.0, 0.0], [8.0, 0.0], [8.0, 6.0], [0.0, 6.0]])
+    walls = np.array([[[3.0, -1.0], [3.0, 7.0]]])
+    base = UwbChannel(dropout_prob=0.0)
+    a = base.simulate(tags, anchors, walls, rng=np.random.default_rng(1))
+    same = replace(base, diag_gap_gain=1.0).simulate(tags, anchors, walls, rng=np.random.default_rng(1))
+    np.testing.assert_array_equal(a.fp_power_dbm, same.fp_power_dbm)
+    radio = replace(base, diag_gap_gain=1.5, diag_gap_offset_db=2.0, power_offset_db=-3.0)
+    b = radio.simulate(tags, anchors, walls, rng=np.random.default_rng(1))
+    np.testing.assert_allclose(b.rx_power_dbm - b.fp_power_dbm, 1.5 * (a.rx_power_dbm - a.fp_power_dbm) + 2.0)
+    np.testing.assert_allclose(b.rx_power_dbm, a.rx_power_dbm - 3.0)
+    np.testing.assert_array_equal(b.ranges_m, a.ranges_m)

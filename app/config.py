@@ -95,8 +95,10 @@ class Settings(BaseSettings):
         default="rule",
         description="rule (the power difference), diagnostics (the logistic model trained on real labelled ranges)"
                     ", window_svm (seed 001's per-anchor SVMs on windows of samples_m, trained from the site's "
-                    "survey) or adaptive (the power difference with each floor's own threshold, fitted without "
-                    "labels on the ranges it has seen; LOCUS_NLOS_POWER_THRESHOLD_DB until then).",
+                    "survey), adaptive (the power difference with each floor's own threshold, fitted without "
+                    "labels on the ranges it has seen; LOCUS_NLOS_POWER_THRESHOLD_DB until then) or "
+                    "diagnostics_site (a logistic model on the diagnostics normalised by each floor's own "
+                    "ranges; the rule until its first 64 reports).",
     )
     nlos_weight: float = Field(default=0.1, gt=0.0, le=1.0, description="Weight of NLOS ranges when fewer than 3 are LOS.")
     max_distance_m: float = Field(default=300.0, gt=0.0, description="Distances above this are refused as absurd.")

@@ -1,6 +1,6 @@
 """LOS/NLOS classification on environments and radios it was not fitted on (issue 10 item 6).
 
-    .venv/bin/python bench/nlos_generalise.py            # JSON; about a minute on 2 cores
+    .venv/bin/python bench/nlos_generalise.py [--fixes]   # JSON; about 2 minutes on 2 cores
 
 Leave-one-environment-out accuracy and balanced accuracy (the mean of LOS and NLOS recall;
 NLOS shares differ from 20 % to 80 %) of:
@@ -38,12 +38,12 @@ sys.path.insert(0, str(ROOT))
 
 from app.estimation.los_classifiers import DiagnosticsClassifier, load_shipped_parameters  # noqa: E402
 from app.estimation.nlos import DEFAULT_POWER_THRESHOLD_DB  # noqa: E402
-from app.estimation.nlos_calibration import fit_power_threshold  # noqa: E402
+from app.estimation.nlos_calibration import SiteNormalisation, fit_power_threshold  # noqa: E402
 from app.simulation.nlos_sites import ENVIRONMENTS, RADIOS, apply_radio, simulate_site  # noqa: E402
 
 DATASETS = Path(os.environ.get("LOCUS_DATASETS_DIR", ROOT.parent / "shared" / "datasets"))
 RANGES_CSV = DATASETS / "uwb-kolakowski-2018" / "ranges.csv"
-METHODS = ("rule", "diagnostics_shipped", "diagnostics_loeo", "adaptive")
+METHODS = ("rule", "diagnostics_shipped", "diagnostics_loeo", "adaptive", "diagnostics_site")
 
 
 def scores(pred: np.ndarray, y: np.ndarray) -> dict:
@@ -70,6 +70,20 @@ def concat(parts: list[dict]) -> dict:
     return {k: np.concatenate([p[k] for p in parts]) for k in ("rx", "fp", "d", "y")}
 
 
+def normalised(part: dict, seen: dict) -> np.ndarray:
+    """The part's features on the scale of the site's ``seen`` (unlabelled) ranges."""
+    return SiteNormalisation.fit(seen["rx"], seen["fp"], seen["d"]).features(part["rx"], part["fp"], part["d"])
+
+
+def site_model(parts: list[tuple[np.ndarray, np.ndarray]]):
+    from sklearn.linear_model import LogisticRegression
+
+    x = np.concatenate([p[0] for p in parts])
+    y = np.concatenate([p[1] for p in parts])
+    ok = np.isfinite(x).all(axis=1)
+    return LogisticRegression(class_weight="balanced", max_iter=1000).fit(x[ok], y[ok])
+
+
 def judge(test: dict, *, seen_gap_db: np.ndarray, shipped: DiagnosticsClassifier,
           loeo: DiagnosticsClassifier) -> tuple[dict, dict]:
     fit = fit_power_threshold(seen_gap_db)
@@ -80,7 +94,7 @@ def judge(test: dict, *, seen_gap_db: np.ndarray, shipped: DiagnosticsClassifier
         "diagnostics_loeo": loeo.predict(test["rx"], test["fp"], test["d"]),
         "adaptive": gap > fit.threshold_db,
     }
-    return {m: scores(pred[m], test["y"]) for m in METHODS}, fit.to_dict()
+    return {m: scores(p, test["y"]) for m, p in pred.items()}, fit.to_dict()
 
 
 def simulated_cases(n_points: int) -> dict[str, dict]:
@@ -125,6 +139,10 @@ def run(ranges_csv: Path | None, *, n_points: int = 300) -> dict:
         real = labelled(r["rx_power_dbm"], r["fp_power_dbm"], r["distance_m"], r["nlos"])
         real_groups = {"tag_location": r["tag_location"], "anchor": r["anchor_id"]}
 
+    # Each simulated site's ranges on its own scale (fitted on its seen ranges), once.
+    sim_scaled = {name: [(normalised(c[k], c["seen"]), c[k]["y"]) for k in ("seen", "test")]
+                  for name, c in sims.items()}
+    real_scaled = (normalised(real, real), real["y"]) if real is not None else None
     cases: dict[str, dict] = {}
     for name, case in sims.items():
         train = [c["seen"] for c in sims.values() if c["env"] != case["env"]]
@@ -134,6 +152,12 @@ def run(ranges_csv: Path | None, *, n_points: int = 300) -> dict:
         t = concat(train)
         loeo = DiagnosticsClassifier(**kw).fit(t["rx"], t["fp"], t["d"], t["y"])
         s, fit = judge(case["test"], seen_gap_db=case["seen"]["rx"] - case["seen"]["fp"], shipped=shipped, loeo=loeo)
+        # Each training site on its own scale (its seen ranges), the held-out one on its own.
+        parts = [p for other, c in sims.items() if c["env"] != case["env"] for p in sim_scaled[other]]
+        if real_scaled is not None:
+            parts.append(real_scaled)
+        model = site_model(parts)
+        s["diagnostics_site"] = scores(model.predict(sim_scaled[name][1][0]), case["test"]["y"])
         cases[name] = {"environment": case["env"], "held_out": "environment (all its radios)",
                        "ranges": int(case["test"]["y"].size), "nlos_share": round(float(case["test"]["y"].mean()), 3),
                        "threshold": fit, "scores": s}
@@ -141,6 +165,7 @@ def run(ranges_csv: Path | None, *, n_points: int = 300) -> dict:
     real_names = []
     if real is not None:
         all_sims = concat([c[k] for c in sims.values() for k in ("seen", "test")])
+        sim_parts = [p for parts in sim_scaled.values() for p in parts]
         for radio in RADIOS:
             rx, fp = apply_radio(real["rx"], real["fp"], radio, rng=np.random.default_rng(7))
             seen_radio = labelled(rx, fp, real["d"], real["y"])
@@ -160,6 +185,10 @@ def run(ranges_csv: Path | None, *, n_points: int = 300) -> dict:
                     pooled["diagnostics_shipped"][held] = shipped.predict(test["rx"], test["fp"], test["d"])
                     pooled["diagnostics_loeo"][held] = loeo.predict(test["rx"], test["fp"], test["d"])
                     pooled["adaptive"][held] = gap > fit.threshold_db
+                    # The site's scale from the other groups' ranges (unlabelled), the model from
+                    # their labels on that scale and the simulated sites on theirs.
+                    model = site_model([(normalised(rest, rest), rest["y"]), *sim_parts])
+                    pooled["diagnostics_site"][held] = model.predict(normalised(test, rest))
                 name = f"kolakowski/{radio} by {group_name}"
                 full_fit = fit_power_threshold(rx - fp)
                 cases[name] = {"environment": "kolakowski (real)", "held_out": f"{group_name} ({np.unique(groups).size} groups)",
@@ -174,7 +203,10 @@ def run(ranges_csv: Path | None, *, n_points: int = 300) -> dict:
         "what": "LOS/NLOS classification, leave one environment out (issue 10 item 6)",
         "methods": {"rule": "rx - fp > 4 dB", "diagnostics_shipped": "the shipped logistic model (Kolakowski)",
                     "diagnostics_loeo": "the shipped recipe retrained without the held-out environment/group",
-                    "adaptive": "the site's own threshold fitted without labels on its earlier ranges"},
+                    "adaptive": "the site's own threshold fitted without labels on its earlier ranges",
+                    "diagnostics_site": "a logistic model on diagnostics normalised per site (SiteNormalisation: "
+                                        "gap against the site's threshold in LOS sigmas, rx against the site's LOS "
+                                        "path loss), trained without the held-out environment/group"},
         "summary": {
             "simulated": summary(cases, sim_names),
             **({"real_by_tag_location": summary(cases, [n for n in real_names if "tag_location" in n]),
@@ -187,13 +219,43 @@ def run(ranges_csv: Path | None, *, n_points: int = 300) -> dict:
     }
 
 
+def fixes(ranges_csv: Path) -> dict:
+    """``uwb`` fixes of the real flat's epochs (>= 3 ranges) with each classifier, through the
+    engine as ``bench/nlos_real.py`` runs it (the site-fitted classifiers learn as they go)."""
+    import importlib.util
+    import tempfile
+
+    from app.config import Settings
+    from app.datasets import convert
+    from app.evaluation.runner import _parse_test_line, build_site
+    from app.jsonl import read_jsonl
+
+    spec = importlib.util.spec_from_file_location("nlos_real", ROOT / "bench" / "nlos_real.py")
+    nr = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(nr)
+    settings = Settings(database_url="sqlite://")
+    with tempfile.TemporaryDirectory() as tmp:
+        convert("uwb-kolakowski-2018", ranges_csv, Path(tmp))
+        doc = json.loads((Path(tmp) / "deployment.json").read_text(encoding="utf-8"))
+        lines = [ln for ln in read_jsonl(Path(tmp) / "test.jsonl") if ln.get("kind") == "uwb" and len(ln["ranges"]) >= 3]
+    _doc, model = build_site(doc, [], settings=settings)
+    reports = [_parse_test_line(i, ln, model, settings) for i, ln in enumerate(lines)]
+    truths = [ln["truth"] for ln in lines]
+    return {c: nr.stats(nr.locate_errors(nr.make_engine(model, "uwb", c, settings), reports, truths))
+            for c in ("rule", "adaptive", "diagnostics_site")}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object (the default too)")
     ap.add_argument("--data", type=Path, default=RANGES_CSV, help="Kolakowski ranges.csv")
     ap.add_argument("--points", type=int, default=300, help="tag points per simulated draw")
+    ap.add_argument("--fixes", action="store_true", help="also the real flat's uwb fixes per classifier")
     args = ap.parse_args(argv)
-    print(json.dumps(run(args.data, n_points=args.points), indent=2))
+    out = run(args.data, n_points=args.points)
+    if args.fixes and args.data.is_file():
+        out["real_flat_uwb_fixes"] = fixes(args.data)
+    print(json.dumps(out, indent=2))
     return 0
 
 

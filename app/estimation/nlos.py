@@ -9,6 +9,9 @@ Two kinds of evidence (METHODS.md "LOS/NLOS handling"):
   84.5 % at 3.5 dB; 82.2 % when the threshold is chosen leaving each tag location out).
   4 dB sits mid-plateau (3.5-4.5 dB all give 83-84.5 %) and keeps more LOS ranges than
   3.5 dB does (LOS recall 65 % vs 56 %); 6 dB would be worse than calling everything NLOS.
+  Those figures hold on that radio in that flat: on simulated sites with other radios and
+  materials the rule is right on 51-97 % (``bench/nlos_generalise.py``), and
+  :mod:`app.estimation.nlos_calibration` fits a site's own threshold without labels.
 - residual consistency: NLOS ranges are biased long (seed 000), so a report whose ranges do
   not fit one position within the noise has an outlier; the range whose removal restores
   consistency best (preferring the ones measured too long) is the NLOS one.
@@ -340,7 +343,7 @@ def locate_uwb(
 
 # --------------------------------------------------------------------------- the methods
 
-NLOS_CLASSIFIERS = ("rule", "diagnostics", "window_svm", "adaptive")
+NLOS_CLASSIFIERS = ("rule", "diagnostics", "window_svm", "adaptive", "diagnostics_site")
 
 
 class ScreenedUwb(_RangingMethod):
@@ -360,7 +363,9 @@ class ScreenedUwb(_RangingMethod):
         elsewhere) or "adaptive" (the rule with the site's own threshold,
         :mod:`app.estimation.nlos_calibration`: the engine fits it per floor on the ranges
         it has seen and passes its 0/1 decisions in ``RangeBatch.nlos_probability``; without
-        them, the fixed rule). ``rule_only`` ignores "diagnostics".
+        them, the fixed rule) or "diagnostics_site" (the shipped
+        ``nlos_calibration.SiteDiagnosticsClassifier`` on the floor's own diagnostics scale,
+        passed the same way). ``rule_only`` ignores "diagnostics".
     nlos_model : the document ``locus model train-nlos`` writes (``classifier`` and
         ``bias_correction``) for "diagnostics"; None = the shipped model.
     rule_only : Filtered_LSS: no down-weighting, labels "uwb" (LOS only) or "lss".

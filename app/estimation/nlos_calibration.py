@@ -3,8 +3,9 @@
 The power rule ``rx_power_dbm - fp_power_dbm > 4 dB => NLOS`` (``nlos.nlos_from_power``) was
 chosen on one radio in one flat. Another chip reports the gap with its own offset and scale,
 dense multipath off metal raises and widens the LOS gap, and the rule then calls most LOS
-ranges NLOS (a +3 dB offset: 51-83 % right on the simulated sites of
-``app.simulation.nlos_sites``, against 93-98 % with the site's own threshold).
+ranges NLOS (a +3 dB offset: 51-82 % right on the simulated sites of
+``app.simulation.nlos_sites``, against 92-97 % with the site's own threshold;
+``bench/nlos_generalise.py``).
 
 What does not move between sites is the shape: blocking only ever takes more from the first
 path than from the total, so a site's gaps are a LOS peak with NLOS mass to its right.
@@ -13,9 +14,10 @@ path than from the total, so a site's gaps are a LOS peak with NLOS mass to its 
    ``bandwidth_db``) holding at least ``min_peak`` of the highest density. Its left flank is
    (nearly) LOS only, so its spread is the half-normal MAD of the gaps below the mode
    (``sigma = 1.4826 median(mode - x)``) and its share twice the share below the mode.
-2. A mixture refined by EM (Dempster, Laird and Rubin 1977): one LOS Gaussian and
-   ``n_nlos_components`` NLOS Gaussians whose means stay at least one LOS sigma above the
-   LOS mean (NLOS only adds to the gap).
+2. A mixture refined by EM (Dempster, Laird and Rubin 1977): one LOS Gaussian and 1-4
+   NLOS Gaussians (as many as BIC prefers: walls of different kinds and counts make NLOS
+   bumps) whose means stay at least one LOS sigma above the LOS mean (NLOS only adds to
+   the gap).
 3. The threshold: where the LOS posterior first falls below 1/2 above the LOS mean (the
    maximum a posteriori decision under the fitted mixture).
 
@@ -37,9 +39,12 @@ import numpy as np
 
 from app.estimation.nlos import DEFAULT_POWER_THRESHOLD_DB
 
-__all__ = ["PowerThresholdCalibration", "PowerThresholdFit", "fit_power_threshold"]
+__all__ = ["PowerThresholdCalibration", "PowerThresholdFit", "SITE_FEATURES", "SiteDiagnosticsClassifier",
+           "SiteNormalisation", "SiteScaleCalibration", "fit_power_threshold"]
 
 _SQRT_2PI = np.sqrt(2.0 * np.pi)
+#: NLOS components tried when ``n_nlos_components`` is None (the lowest BIC wins).
+MAX_NLOS_COMPONENTS = (1, 2, 3, 4)
 #: Reports per block of :meth:`PowerThresholdCalibration.feed` (then the last one repeats).
 BLOCK_SIZES = (64, 128, 256, 512, 1024)
 
@@ -95,10 +100,20 @@ def _los_peak(x: np.ndarray, bandwidth_db: float, min_peak: float) -> tuple[floa
     return mode, sigma, share
 
 
-def _em(x: np.ndarray, mode: float, sigma: float, share: float, n_nlos: int, iterations: int):
-    """LOS + n_nlos NLOS Gaussians by EM from the peak's start, NLOS means kept >= LOS mean +
-    LOS sigma. (Holding the LOS mean and sigma at the left flank's was tried: it fails where a
-    noisy first path widens the LOS peak beyond its flank, 0.67 on the noisy factory hall.)"""
+def _binned(x: np.ndarray, width_db: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """(centres, counts) of the occupied bins of ``width_db``: EM on a site's 20,000 gaps then
+    costs what it costs on a few hundred bins (the rounding is far below any radio's noise)."""
+    index = np.round(x / width_db).astype(np.int64)
+    values, counts = np.unique(index, return_counts=True)
+    return values * width_db, counts.astype(float)
+
+
+def _em(x: np.ndarray, centres: np.ndarray, counts: np.ndarray, mode: float, sigma: float, share: float,
+        n_nlos: int, iterations: int):
+    """LOS + n_nlos NLOS Gaussians by EM (on the binned gaps) from the peak's start, NLOS
+    means kept >= LOS mean + LOS sigma. (Holding the LOS mean and sigma at the left flank's
+    was tried: it fails where a noisy first path widens the LOS peak beyond its flank, 0.67
+    on the noisy factory hall.)"""
     rest = x[x > mode + 2.0 * sigma]
     if rest.size < 2 * n_nlos:
         rest = x[x > mode]
@@ -108,20 +123,20 @@ def _em(x: np.ndarray, mode: float, sigma: float, share: float, n_nlos: int, ite
     sds = np.r_[sigma, np.full(n_nlos, max(float(np.std(rest)), sigma) / n_nlos)]
     w = np.r_[share, np.full(n_nlos, (1.0 - share) / n_nlos)]
     floor = 0.1
+    c, n = centres[:, None], counts.sum()
     for _ in range(iterations):
-        dens = w * _normal_pdf(x[:, None], means, sds)
-        total = np.maximum(dens.sum(axis=1, keepdims=True), 1e-300)
-        resp = dens / total
+        dens = w * _normal_pdf(c, means, sds)
+        resp = counts[:, None] * dens / np.maximum(dens.sum(axis=1, keepdims=True), 1e-300)
         nk = resp.sum(axis=0) + 1e-9
-        new_w = nk / x.size
-        new_means = (resp * x[:, None]).sum(axis=0) / nk
-        new_sds = np.maximum(np.sqrt((resp * (x[:, None] - new_means) ** 2).sum(axis=0) / nk), floor)
+        new_w = nk / n
+        new_means = (resp * c).sum(axis=0) / nk
+        new_sds = np.maximum(np.sqrt((resp * (c - new_means) ** 2).sum(axis=0) / nk), floor)
         new_means[1:] = np.maximum(new_means[1:], new_means[0] + new_sds[0])
         done = np.max(np.abs(new_means - means)) < 1e-6 and np.max(np.abs(new_w - w)) < 1e-8
         w, means, sds = new_w, new_means, new_sds
         if done:
             break
-    loglik = float(np.log(np.maximum((w * _normal_pdf(x[:, None], means, sds)).sum(axis=1), 1e-300)).sum())
+    loglik = float((counts * np.log(np.maximum((w * _normal_pdf(c, means, sds)).sum(axis=1), 1e-300))).sum())
     return w, means, sds, loglik
 
 
@@ -132,7 +147,7 @@ def fit_power_threshold(
     min_ranges: int = 200,
     bandwidth_db: float = 0.4,
     min_peak: float = 0.15,
-    n_nlos_components: int = 2,
+    n_nlos_components: int | None = None,
     min_separation: float = 2.0,
     min_share: float = 0.03,
     iterations: int = 300,
@@ -146,7 +161,8 @@ def fit_power_threshold(
     min_ranges : fewer finite gaps than this: the fallback.
     bandwidth_db : kernel of the density whose lowest peak is the LOS mode.
     min_peak : a peak counts where its density is at least this share of the highest.
-    n_nlos_components : NLOS Gaussians of the mixture (walls of different kinds and counts).
+    n_nlos_components : NLOS Gaussians of the mixture (walls of different kinds and counts);
+        None: the number in 1..4 with the lowest BIC.
     min_separation, min_share : the bimodality checks (module docstring).
 
     Returns
@@ -158,18 +174,24 @@ def fit_power_threshold(
     fallback = float(fallback_db)
     if not np.isfinite(fallback):
         raise ValueError(f"Expected a finite fallback_db, got {fallback_db}")
-    if int(n_nlos_components) < 1 or not (bandwidth_db > 0):
-        raise ValueError(f"Expected n_nlos_components >= 1 and bandwidth_db > 0, got {n_nlos_components}, "
-                         f"{bandwidth_db}")
+    choices = MAX_NLOS_COMPONENTS if n_nlos_components is None else (int(n_nlos_components),)
+    if min(choices) < 1 or not (bandwidth_db > 0):
+        raise ValueError(f"Expected n_nlos_components >= 1 (or None) and bandwidth_db > 0, got "
+                         f"{n_nlos_components}, {bandwidth_db}")
     n = int(x.size)
     if n < max(int(min_ranges), 10):
         return PowerThresholdFit(fallback, False, "too_few", n)
     mode, sigma, share = _los_peak(x, float(bandwidth_db), float(min_peak))
-    w, means, sds, loglik = _em(x, mode, sigma, share, int(n_nlos_components), int(iterations))
-    k_params = 3 * (1 + int(n_nlos_components)) - 1
-    bic_mix = -2.0 * loglik + k_params * np.log(n)
+    centres, counts = _binned(x)
+    best = None
+    for k in choices:
+        w_k, means_k, sds_k, loglik = _em(x, centres, counts, mode, sigma, share, k, int(iterations))
+        bic = -2.0 * loglik + (3 * (1 + k) - 1) * np.log(n)
+        if best is None or bic < best[0]:
+            best = (bic, w_k, means_k, sds_k)
+    bic_mix, w, means, sds = best
     mu1, s1 = float(x.mean()), max(float(x.std()), 1e-6)
-    bic_one = -2.0 * float(np.log(np.maximum(_normal_pdf(x, mu1, s1), 1e-300)).sum()) + 2 * np.log(n)
+    bic_one = -2.0 * float((counts * np.log(np.maximum(_normal_pdf(centres, mu1, s1), 1e-300))).sum()) + 2 * np.log(n)
     los_w, nlos_w = float(w[0]), float(w[1:].sum())
     nlos_mean = float((w[1:] * means[1:]).sum() / max(nlos_w, 1e-12))
     nlos_var = float((w[1:] * (sds[1:] ** 2 + (means[1:] - nlos_mean) ** 2)).sum() / max(nlos_w, 1e-12))
@@ -240,3 +262,197 @@ class PowerThresholdCalibration:
                 self._blocks += 1
             start = stop
         return out
+
+
+# --------------------------------------------------------------------------------------
+# Diagnostics on the site's own scale
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SiteNormalisation:
+    """A site's diagnostics scale, fitted without labels, so that features mean the same on
+    any radio: the gap against the site's own threshold in units of its LOS spread, and the
+    total power against what the site's own LOS ranges receive at that distance.
+
+    ``features`` gives, per range, ``(gap - threshold_db) / los_sigma_db`` and
+    ``(rx - (rx_at_1m_dbm + rx_slope_db * log10(d))) / rx_sigma_db``: blocking takes power
+    from the first path first (the gap) and from the total too (the power deficit), and
+    both are read relative to the site, not to the training hardware's absolute dBm.
+    """
+
+    threshold: PowerThresholdFit
+    los_sigma_db: float
+    rx_at_1m_dbm: float
+    rx_slope_db: float
+    rx_sigma_db: float
+
+    @classmethod
+    def fit(cls, rx_power_dbm, fp_power_dbm, distance_m, **fit_options) -> SiteNormalisation:
+        """From a site's unlabelled ranges (any shape, NaN ignored)."""
+        rx, fp, d = (np.asarray(v, dtype=float).ravel() for v in (rx_power_dbm, fp_power_dbm, distance_m))
+        if not (rx.shape == fp.shape == d.shape):
+            raise ValueError(f"Expected rx_power_dbm, fp_power_dbm and distance_m of one shape, got "
+                             f"{np.shape(rx_power_dbm)}, {np.shape(fp_power_dbm)}, {np.shape(distance_m)}")
+        ok = np.isfinite(rx) & np.isfinite(fp) & np.isfinite(d) & (d > 0)
+        rx, fp, d = rx[ok], fp[ok], d[ok]
+        fit = fit_power_threshold(rx - fp, **fit_options)
+        los_sigma = fit.los_sigma_db if np.isfinite(fit.los_sigma_db) else 1.0
+        los = (rx - fp) <= fit.threshold_db
+        if los.sum() < 20:
+            los = np.ones(rx.size, dtype=bool)
+        if los.sum() < 3:
+            return cls(fit, float(los_sigma), float(np.nanmedian(rx)) if rx.size else -80.0, 0.0, 3.0)
+        # Log-distance path loss on the site's LOS ranges (least squares, one trimming pass).
+        a = np.column_stack([np.ones(int(los.sum())), np.log10(np.maximum(d[los], 0.3))])
+        y = rx[los]
+        beta = np.linalg.lstsq(a, y, rcond=None)[0]
+        r = y - a @ beta
+        keep = np.abs(r - np.median(r)) <= 3.0 * 1.4826 * np.median(np.abs(r - np.median(r))) + 1e-9
+        if keep.sum() >= 3:
+            beta = np.linalg.lstsq(a[keep], y[keep], rcond=None)[0]
+            r = y - a @ beta
+        sigma = max(float(1.4826 * np.median(np.abs(r - np.median(r)))), 0.3)
+        return cls(fit, float(max(los_sigma, 0.2)), float(beta[0]), float(beta[1]), sigma)
+
+    def features(self, rx_power_dbm, fp_power_dbm, distance_m) -> np.ndarray:
+        """(..., 2) float, the inputs' shape plus the two features; NaN where an input is."""
+        rx, fp, d = (np.asarray(v, dtype=float) for v in (rx_power_dbm, fp_power_dbm, distance_m))
+        gap = (rx - fp - self.threshold.threshold_db) / self.los_sigma_db
+        with np.errstate(invalid="ignore", divide="ignore"):
+            expected = self.rx_at_1m_dbm + self.rx_slope_db * np.log10(np.maximum(d, 0.3))
+        deficit = (rx - expected) / self.rx_sigma_db
+        return np.stack([gap, deficit], axis=-1)
+
+    def to_dict(self) -> dict:
+        return {"threshold": self.threshold.to_dict(), "los_sigma_db": round(self.los_sigma_db, 3),
+                "rx_at_1m_dbm": round(self.rx_at_1m_dbm, 2), "rx_slope_db": round(self.rx_slope_db, 2),
+                "rx_sigma_db": round(self.rx_sigma_db, 3)}
+
+
+SITE_SHIPPED_FILE = "nlos_site_diagnostics.json"
+SITE_PARAMETERS_FORMAT = "locus.nlos-site-diagnostics/1"
+#: The two features of :meth:`SiteNormalisation.features`, in order.
+SITE_FEATURES = ("gap_vs_site_threshold", "rx_vs_site_path_loss")
+
+
+class SiteDiagnosticsClassifier:
+    """P(NLOS) from the diagnostics on the site's own scale (:class:`SiteNormalisation`):
+    ``z = b + w . (x - mean) / scale`` over ``SITE_FEATURES``, ``P = 1 / (1 + exp(-z))``,
+    a logistic regression (scikit-learn at fit time, numpy at prediction; no pickle).
+
+    Trained on many sites each normalised by its own unlabelled ranges, it judges a new
+    site's ranges on that site's scale, so a radio's offset, gain or transmit power does
+    not move its decisions the way they move a model on absolute dBm.
+    """
+
+    def __init__(self, *, C: float = 1.0, class_weight: str | None = "balanced", threshold: float = 0.5):
+        self.C = C
+        self.class_weight = class_weight
+        self.threshold = threshold
+        self.provenance: dict = {}
+
+    def fit(self, features: np.ndarray, labels_nlos: np.ndarray) -> SiteDiagnosticsClassifier:
+        """features : (n, 2) from ``SiteNormalisation.features`` (rows with NaN left out);
+        labels_nlos : (n,) bool, both classes required."""
+        from sklearn.linear_model import LogisticRegression
+
+        x = np.asarray(features, dtype=float).reshape(-1, len(SITE_FEATURES))
+        y = np.asarray(labels_nlos, dtype=bool).ravel()
+        if y.size != x.shape[0]:
+            raise ValueError(f"Expected {x.shape[0]} labels, got {y.size}")
+        ok = np.isfinite(x).all(axis=1)
+        x, y = x[ok], y[ok]
+        if np.unique(y).size != 2:
+            raise ValueError(f"Expected LOS and NLOS ranges, got {int(y.sum())} NLOS of {y.size}")
+        self.mean_, self.scale_ = x.mean(axis=0), np.where(x.std(axis=0) > 0, x.std(axis=0), 1.0)
+        lr = LogisticRegression(C=float(self.C), class_weight=self.class_weight, max_iter=1000)
+        lr.fit((x - self.mean_) / self.scale_, y)
+        self.coef_, self.intercept_ = lr.coef_[0].astype(float), float(lr.intercept_[0])
+        self.n_train_ = int(y.size)
+        return self
+
+    def predict_proba(self, features: np.ndarray) -> np.ndarray:
+        """P(NLOS), the features' shape without its last axis; NaN where a feature is NaN."""
+        if not hasattr(self, "coef_"):
+            raise ValueError("SiteDiagnosticsClassifier is not fitted; call fit or from_dict")
+        x = np.asarray(features, dtype=float)
+        if x.shape[-1] != len(SITE_FEATURES):
+            raise ValueError(f"Expected features with a last axis of {len(SITE_FEATURES)}, got {x.shape}")
+        z = ((x - self.mean_) / self.scale_) @ self.coef_ + self.intercept_
+        with np.errstate(over="ignore"):
+            return np.where(np.isfinite(z), 1.0 / (1.0 + np.exp(-np.clip(z, -500, 500))), np.nan)
+
+    def to_dict(self) -> dict:
+        return {"features": list(SITE_FEATURES), "C": float(self.C), "class_weight": self.class_weight,
+                "threshold": float(self.threshold), "standardise_mean": self.mean_.tolist(),
+                "standardise_scale": self.scale_.tolist(), "coef": self.coef_.tolist(),
+                "intercept": self.intercept_, "n_train": self.n_train_, "provenance": dict(self.provenance)}
+
+    @classmethod
+    def from_dict(cls, d) -> SiteDiagnosticsClassifier:
+        try:
+            if tuple(d["features"]) != SITE_FEATURES:
+                raise ValueError(f"Expected features {SITE_FEATURES}, got {tuple(d['features'])}")
+            obj = cls(C=d["C"], class_weight=d["class_weight"], threshold=d["threshold"])
+            obj.mean_, obj.scale_, obj.coef_ = (np.asarray(d[k], dtype=float) for k in (
+                "standardise_mean", "standardise_scale", "coef"))
+            obj.intercept_, obj.n_train_ = float(d["intercept"]), int(d.get("n_train", 0))
+            obj.provenance = dict(d.get("provenance", {}))
+        except KeyError as exc:
+            raise ValueError(f"SiteDiagnosticsClassifier parameters lack {exc}") from exc
+        k = len(SITE_FEATURES)
+        if not (obj.mean_.shape == obj.scale_.shape == obj.coef_.shape == (k,)) or not (obj.scale_ > 0).all():
+            raise ValueError(f"Expected {k} means, positive scales and coefficients")
+        return obj
+
+    @classmethod
+    def default(cls) -> SiteDiagnosticsClassifier:
+        """The shipped model (``app/estimation/data/nlos_site_diagnostics.json``)."""
+        import json
+        from importlib import resources
+
+        doc = json.loads(resources.files("app.estimation").joinpath("data", SITE_SHIPPED_FILE).read_text("utf-8"))
+        if doc.get("format") != SITE_PARAMETERS_FORMAT:
+            raise ValueError(f"Expected {SITE_SHIPPED_FILE} in format {SITE_PARAMETERS_FORMAT!r}, "
+                             f"got {doc.get('format')!r}")
+        return cls.from_dict(doc["classifier"])
+
+
+class SiteScaleCalibration:
+    """One site's (or floor's) :class:`SiteNormalisation` over the latest ranges it has seen,
+    refitted block by block like :class:`PowerThresholdCalibration` (blocks counted in
+    reports, so any batch size gives the same decisions); None until the first block."""
+
+    def __init__(self, *, capacity: int = 20000, block_sizes=BLOCK_SIZES, **fit_options):
+        self.capacity = int(capacity)
+        self.block_sizes = tuple(int(b) for b in block_sizes)
+        self.fit_options = fit_options
+        self._ranges: deque = deque(maxlen=self.capacity)
+        self._pending: list[np.ndarray] = []
+        self._n_pending = 0
+        self._blocks = 0
+        self.fit_: SiteNormalisation | None = None
+
+    def feed(self, rx_power_dbm: np.ndarray, fp_power_dbm: np.ndarray,
+             distance_m: np.ndarray) -> list[tuple[int, int, SiteNormalisation | None]]:
+        """Segments ``(start, stop, normalisation)`` covering the (n, m) batch's rows."""
+        rows = np.stack([np.atleast_2d(np.asarray(v, dtype=float)) for v in (rx_power_dbm, fp_power_dbm,
+                                                                              distance_m)], axis=-1)
+        n = rows.shape[0]
+        segments, start = [], 0
+        while start < n:
+            size = self.block_sizes[min(self._blocks, len(self.block_sizes) - 1)]
+            stop = min(n, start + size - self._n_pending)
+            segments.append((start, stop, self.fit_))
+            self._pending.append(rows[start:stop].reshape(-1, 3))
+            self._n_pending += stop - start
+            if self._n_pending >= size:
+                block = np.concatenate(self._pending)
+                self._ranges.extend(block[np.isfinite(block).all(axis=1)].tolist())
+                seen = np.array(self._ranges, dtype=float).reshape(-1, 3)
+                self.fit_ = SiteNormalisation.fit(seen[:, 0], seen[:, 1], seen[:, 2], **self.fit_options)
+                self._pending, self._n_pending = [], 0
+                self._blocks += 1
+            start = stop
+        return segments

@@ -44,7 +44,7 @@ from app.estimation.geometry import distance_to_polygon_m
 from app.estimation.los_classifiers import DiagnosticsClassifier, NlosBiasModel, WindowStatisticsSvm
 from app.estimation.methods import ESTIMATORS, METHODS, NLOS_CLASSIFIERS, build
 from app.estimation.nlos import DEFAULT_POWER_THRESHOLD_DB, nlos_from_power
-from app.estimation.nlos_calibration import PowerThresholdCalibration
+from app.estimation.nlos_calibration import PowerThresholdCalibration, SiteDiagnosticsClassifier, SiteScaleCalibration
 from app.estimation.ranging_noise import RangingNoise
 from app.estimation.tracking import PositionTracker, TrackerSettings
 from app.locating.reports import Fix, Report, UwbReport, WifiScanReport, ZoneEvent
@@ -78,8 +78,9 @@ class EngineSettings:
     # How ranges with diagnostics are judged: the rx - fp rule (one threshold for every radio), the
     # logistic model trained on the Kolakowski ranges (better there, tied to that hardware),
     # seed 001's per-anchor SVMs on windows of ``samples_m`` (trained from the site's
-    # survey; ranges without a window fall back to the rule), or "adaptive": the rule with
-    # each floor's own threshold, fitted without labels on the ranges it has seen.
+    # survey; ranges without a window fall back to the rule), "adaptive": the rule with
+    # each floor's own threshold, fitted without labels on the ranges it has seen, or
+    # "diagnostics_site": a logistic model on the diagnostics put on the floor's own scale.
     nlos_classifier: str = "rule"
     # Parameters for "diagnostics" (the document `locus model train-nlos --out` writes); None
     # = the shipped model.
@@ -412,6 +413,9 @@ class MethodEngine:
         # Per (site, geometry, floor), for nlos_classifier "adaptive": the rx - fp threshold
         # fitted on the floor's own unlabelled ranges (app.estimation.nlos_calibration).
         self._thresholds: dict[tuple, PowerThresholdCalibration] = {}
+        # Per (site, geometry, floor), for "diagnostics_site": the floor's diagnostics scale.
+        self._scales: dict[tuple, SiteScaleCalibration] = {}
+        self._site_classifier: SiteDiagnosticsClassifier | None = None
 
     def state_counts(self) -> dict[str, int]:
         return {"tags": len(self._tags),
@@ -529,6 +533,8 @@ class MethodEngine:
             power_nlos = None
             if self.settings.nlos_classifier == "adaptive":
                 power_nlos, p_window = self._adaptive_screen(model, floor, rx_f, fp_f)
+            elif self.settings.nlos_classifier == "diagnostics_site":
+                power_nlos, p_window = self._site_screen(model, floor, rx_f, fp_f, raw_f)
             for start, stop, sigma in self._range_sigma(model, floor, r_f, rx_f, fp_f, heights[local],
                                                         power_nlos=power_nlos):
                 seg = slice(start, stop)
@@ -559,6 +565,33 @@ class MethodEngine:
         with np.errstate(invalid="ignore"):
             is_nlos = has & (gap > threshold[:, None])
         return is_nlos, np.where(has, is_nlos.astype(float), np.nan)
+
+    def _site_screen(self, model: SiteModel, floor: FloorModel, rx_dbm, fp_dbm, ranges_m):
+        """``(is_nlos, p_nlos)`` of one floor batch by the shipped site-normalised model on
+        the floor's own diagnostics scale, fitted on its earlier reports in blocks counted in
+        reports (:class:`~app.estimation.nlos_calibration.SiteScaleCalibration`); the fixed
+        rule (as 0/1) until the first block is in. NaN without diagnostics."""
+        key = (model.site_id, model.geometry_key(), floor.id)
+        scale = self._scales.get(key)
+        if scale is None:
+            if len(self._scales) > 1024:  # old geometries
+                self._scales.clear()
+            scale = self._scales[key] = SiteScaleCalibration(fallback_db=self.settings.nlos_power_threshold_db)
+        if self._site_classifier is None:
+            self._site_classifier = SiteDiagnosticsClassifier.default()
+        gap = rx_dbm - fp_dbm
+        has = np.isfinite(gap) & np.isfinite(ranges_m)
+        p = np.full(gap.shape, np.nan)
+        for start, stop, norm in scale.feed(rx_dbm, fp_dbm, ranges_m):
+            seg = slice(start, stop)
+            if norm is None:
+                with np.errstate(invalid="ignore"):
+                    p[seg] = (gap[seg] > self.settings.nlos_power_threshold_db).astype(float)
+            else:
+                p[seg] = self._site_classifier.predict_proba(norm.features(rx_dbm[seg], fp_dbm[seg], ranges_m[seg]))
+        p = np.where(has, p, np.nan)
+        with np.errstate(invalid="ignore"):
+            return has & (p >= self._site_classifier.threshold), p
 
     def _range_sigma(self, model: SiteModel, floor: FloorModel, ranges_m, rx_dbm, fp_dbm, heights, *,
                      power_nlos=None) -> list:

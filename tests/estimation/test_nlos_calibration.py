@@ -139,3 +139,63 @@ def test_the_running_fit_gives_the_same_thresholds_in_any_batch_size():
     cal = PowerThresholdCalibration()
     pieces = np.concatenate([cal.feed(g[i:i + 37]) for i in range(0, g.shape[0], 37)])
     np.testing.assert_array_equal(whole, pieces)
+
+
+# ------------------------------------------------------------ diagnostics on the site's scale
+
+
+def test_diagnostics_normalised_per_site_carry_a_model_to_another_radio_and_raw_ones_do_not():
+    from sklearn.linear_model import LogisticRegression
+
+    from app.estimation.nlos_calibration import SiteNormalisation
+
+    train = simulate_site("flat", "dw1000", seed=10)
+    other = simulate_site("flat", "gain_1.4", seed=11)  # +6 dB transmit power, gap x1.4 - 1 dB
+
+    def scaled(site):
+        return SiteNormalisation.fit(site.rx_power_dbm, site.fp_power_dbm, site.distance_m).features(
+            site.rx_power_dbm, site.fp_power_dbm, site.distance_m)
+
+    def raw(site):
+        return np.column_stack([site.rx_power_dbm, site.fp_power_dbm, site.distance_m])
+
+    for features, expect_ok in ((scaled, True), (raw, False)):
+        model = LogisticRegression(class_weight="balanced", max_iter=1000).fit(features(train), train.nlos)
+        acc = float((model.predict(features(other)) == other.nlos).mean())
+        assert (acc >= 0.93) == expect_ok, (features.__name__, acc)
+
+
+def test_site_normalisation_reads_the_site_path_loss_and_refuses_mismatched_shapes():
+    from app.estimation.nlos_calibration import SiteNormalisation
+
+    site = simulate_site("factory_hall", "noisy_fp", seed=12)  # rx 5 dB low: a weaker antenna
+    norm = SiteNormalisation.fit(site.rx_power_dbm, site.fp_power_dbm, site.distance_m)
+    ch = ENVIRONMENTS["factory_hall"].channel
+    assert norm.rx_at_1m_dbm == pytest.approx(ch.rx_power_1m_dbm - 5.0, abs=1.5)
+    assert norm.rx_slope_db == pytest.approx(-10 * ch.path_loss_exponent, abs=3.0)
+    f = norm.features(site.rx_power_dbm[:5], site.fp_power_dbm[:5], site.distance_m[:5])
+    assert f.shape == (5, 2)
+    with pytest.raises(ValueError, match="one shape"):
+        SiteNormalisation.fit(site.rx_power_dbm, site.fp_power_dbm[:-1], site.distance_m)
+
+
+def test_the_shipped_site_model_round_trips_and_holds_on_an_offset_radio_site():
+    from app.estimation.nlos_calibration import SiteDiagnosticsClassifier, SiteNormalisation, SiteScaleCalibration
+
+    clf = SiteDiagnosticsClassifier.default()
+    again = SiteDiagnosticsClassifier.from_dict(clf.to_dict())
+    seen, test = simulate_site("office", "offset_3db", seed=13), simulate_site("office", "offset_3db", seed=14)
+    scale = SiteNormalisation.fit(seen.rx_power_dbm, seen.fp_power_dbm, seen.distance_m)
+    x = scale.features(test.rx_power_dbm, test.fp_power_dbm, test.distance_m)
+    np.testing.assert_array_equal(clf.predict_proba(x), again.predict_proba(x))
+    assert ((clf.predict_proba(x) >= 0.5) == test.nlos).mean() >= 0.90
+    with pytest.raises(ValueError, match="features"):
+        SiteDiagnosticsClassifier.from_dict({**clf.to_dict(), "features": ["rx_power_dbm", "fp_power_dbm"]})
+    # The running scale: None for the first block, then fitted; the same in any batch size.
+    obs = test.observation
+    whole = SiteScaleCalibration().feed(obs.rx_power_dbm, obs.fp_power_dbm, obs.ranges_m)
+    assert whole[0][2] is None and whole[-1][2] is not None
+    cal = SiteScaleCalibration()
+    pieces = [seg for i in range(0, obs.ranges_m.shape[0], 50)
+              for seg in cal.feed(obs.rx_power_dbm[i:i + 50], obs.fp_power_dbm[i:i + 50], obs.ranges_m[i:i + 50])]
+    assert pieces[-1][2] == whole[-1][2]

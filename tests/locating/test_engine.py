@@ -240,14 +240,15 @@ def offset_radio_reports(doc, n: int, *, seed: int, t0: float = 0.0):
     return out, blocked
 
 
-def test_the_adaptive_classifier_learns_an_offset_radio_that_the_fixed_rule_misreads(doc):
+@pytest.mark.parametrize("learned", ["adaptive", "diagnostics_site"])
+def test_the_site_fitted_classifiers_learn_an_offset_radio_that_the_fixed_rule_misreads(doc, learned):
     warm, _ = offset_radio_reports(doc, 300, seed=11)
     test, blocked = offset_radio_reports(doc, 100, seed=12, t0=100.0)
     found = {}
-    for classifier in ("rule", "adaptive"):
+    for classifier in ("rule", learned):
         engine = engine_for(doc, method="uwb", fingerprints=False, nlos_classifier=classifier)
         engine.locate(warm)
         fixes = engine.locate(test).fixes
         found[classifier] = np.mean([f.nlos_anchors == [b] for f, b in zip(fixes, blocked)])
     assert found["rule"] < 0.1  # every range reads NLOS to the 4 dB rule
-    assert found["adaptive"] > 0.95, found
+    assert found[learned] > 0.95, found

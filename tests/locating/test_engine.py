@@ -252,3 +252,20 @@ def test_the_site_fitted_classifiers_learn_an_offset_radio_that_the_fixed_rule_m
         found[classifier] = np.mean([f.nlos_anchors == [b] for f, b in zip(fixes, blocked)])
     assert found["rule"] < 0.1  # every range reads NLOS to the 4 dB rule
     assert found[learned] > 0.95, found
+
+
+@pytest.mark.parametrize("learned", ["adaptive", "diagnostics_site"])
+def test_the_site_fitted_classifiers_judge_alike_in_any_batch_size_and_show_their_fit(doc, learned):
+    reports, _ = offset_radio_reports(doc, 260, seed=13)
+    settings = EngineSettings(method="uwb", nlos_classifier=learned)
+    masks = []
+    for size in (260, 37):
+        model = site_of(doc)
+        model.trained = train_site(model, [], [], settings=settings, methods={"uwb"})
+        engine = Engine(lambda site_id, model=model: model, settings)
+        fixes = [f for i in range(0, len(reports), size) for f in engine.locate(reports[i:i + size]).fixes]
+        masks.append([tuple(f.nlos_anchors) for f in fixes])
+        if learned == "adaptive":
+            status = model.nlos_threshold_status()["f0"]
+            assert status["adapted"] and status["threshold_db"] > 6.0, status
+    assert masks[0] == masks[1]

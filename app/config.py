@@ -80,6 +80,16 @@ class Settings(BaseSettings):
     )
     auto_register_tags: bool = Field(default=True, description="Register an unknown tag on the site its first report names.")
     default_tag_height_m: float = Field(default=1.0, ge=0.0, le=10.0, description="Height of tags that do not give theirs.")
+    default_tag_height_sigma_m: float = Field(
+        default=0.5, ge=0.0, le=10.0,
+        description="1-sigma of LOCUS_DEFAULT_TAG_HEIGHT_M for a tag that gives no height (in its report or the "
+                    "deployment): UWB fixes are solved in 3D where the anchors observe z better than this, and a 2D "
+                    "fix's accuracy_m carries the height's error; a tag's recent 3D heights stand in for it while "
+                    "they are better.")
+    tag_height_sigma_m: float = Field(
+        default=0.0, ge=0.0, le=10.0,
+        description="1-sigma of a given tag height (a report's height_m, or the tag's height_m in the deployment); "
+                    "0: the height is known and fixes are 2D at it.")
     range_sigma_m: float = Field(default=0.05, gt=0.0, description="LOS ranging 1-sigma used for covariances "
                                  "(with LOCUS_RANGE_SIGMA_ESTIMATE, only until a site's own estimate is in).")
     range_sigma_estimate: bool = Field(

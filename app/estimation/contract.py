@@ -179,6 +179,10 @@ class RangeBatch:
     range_sigma_m : float or None, the site's LOS ranging sigma as estimated from its own
         residuals (:mod:`app.estimation.ranging_noise`); None: each method's own
         ``range_sigma_m`` (the setting).
+    tag_height_sigma_m : (n,) float >= 0 or None, the 1-sigma of each ``tag_height_m`` (0:
+        known, such as a declared height); where given, the screened UWB methods solve in 3D
+        where the ranges observe z better than that, and a 2D fix's covariance carries the
+        height's error (``trilateration.solve_ranges``). None: every height is known.
     """
 
     ranges_m: np.ndarray
@@ -187,6 +191,7 @@ class RangeBatch:
     tag_height_m: np.ndarray
     nlos_probability: np.ndarray
     range_sigma_m: float | None = None
+    tag_height_sigma_m: np.ndarray | None = None
 
     @classmethod
     def of(cls, ranges_m, *, rx_power_dbm=None, fp_power_dbm=None, tag_height_m=1.0,
@@ -221,7 +226,8 @@ class RangeBatch:
 
     def take(self, rows) -> RangeBatch:
         return RangeBatch(self.ranges_m[rows], self.rx_power_dbm[rows], self.fp_power_dbm[rows],
-                          self.tag_height_m[rows], self.nlos_probability[rows], self.range_sigma_m)
+                          self.tag_height_m[rows], self.nlos_probability[rows], self.range_sigma_m,
+                          None if self.tag_height_sigma_m is None else self.tag_height_sigma_m[rows])
 
     def sigma_or(self, default_m: float) -> float:
         """The batch's estimated ranging sigma where it has one, else ``default_m``."""

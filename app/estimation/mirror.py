@@ -82,7 +82,8 @@ def _principal_line(anchors_xy: np.ndarray, used: np.ndarray):
 
 
 def check_mirror(anchor_positions_m: np.ndarray, ranges_m: np.ndarray, weights: np.ndarray, solution, *,
-                 tag_height_m: np.ndarray, range_sigma_m: float, loss: str = "linear") -> MirrorCheck:
+                 tag_height_m: np.ndarray, range_sigma_m: float, loss: str = "linear",
+                 tag_height_sigma_m: np.ndarray | None = None) -> MirrorCheck:
     """The mirror check of a batch of :func:`~app.estimation.trilateration.solve_ranges` fixes.
 
     ``ranges_m`` and ``weights`` (n, m) are what the fixes were solved with (zero weight:
@@ -109,6 +110,7 @@ def check_mirror(anchor_positions_m: np.ndarray, ranges_m: np.ndarray, weights: 
     w = weights[todo]
     alt = solve_ranges(anchor_positions_m, np.where(used[todo], ranges_m[todo], np.nan), weights=np.where(used[todo], w, 0),
                        tag_height_m=tag_height_m[todo], dimension="2d", range_sigma_m=range_sigma_m, loss=loss,
+                       tag_height_sigma_m=None if tag_height_sigma_m is None else tag_height_sigma_m[todo],
                        initial_position_m=start)
     h = tag_height_m[todo]
 

@@ -227,6 +227,7 @@ def locate_uwb(
     nlos_probability: np.ndarray | None = None,
     fallback_ranges_m: np.ndarray | None = None,
     fallback_weights: np.ndarray | None = None,
+    tag_height_sigma_m: np.ndarray | None = None,
 ) -> UwbFix:
     """The v1 UWB pipeline: NLOS screen, then Filtered_LSS (seed 001) with a fallback.
 
@@ -239,6 +240,8 @@ def locate_uwb(
        Otherwise: trilateration on all ranges, NLOS ones with weight ``nlos_weight``.
     One batched ``solve_ranges`` call serves both cases.
     3. The mirror check of fixes from nearly collinear anchors (:mod:`app.estimation.mirror`).
+    With ``tag_height_sigma_m`` the final solve decides 2D or 3D by the height's
+    observability (``solve_ranges``); the screens before it are 2D at ``tag_height_m``.
 
     Parameters
     ----------
@@ -258,6 +261,8 @@ def locate_uwb(
         weights for the solve on all ranges (for example from
         ``los_classifiers.nlos_bias_correction``); by default the measured ranges with NLOS
         ones weighted ``nlos_weight``.
+    tag_height_sigma_m : (n,) float >= 0 or None, the 1-sigma of ``tag_height_m``
+        (``solve_ranges``); None: the heights are known.
 
     Returns
     -------
@@ -323,7 +328,7 @@ def locate_uwb(
     weights = np.where(los_only[:, None], los.astype(float), fallback_w)
     solution = solve_ranges(
         anchors, solve_with, weights=weights, tag_height_m=tag_height_m, dimension=dimension,
-        range_sigma_m=range_sigma_m, loss=loss,
+        range_sigma_m=range_sigma_m, loss=loss, tag_height_sigma_m=tag_height_sigma_m,
     )
     if consensus.inconsistent.any():
         status = solution.status.copy()
@@ -331,7 +336,7 @@ def locate_uwb(
         solution = replace(solution, status=status)
     mirror = check_mirror(anchors, solve_with, weights, solution,
                           tag_height_m=np.broadcast_to(np.asarray(tag_height_m, dtype=float), (n,)),
-                          range_sigma_m=range_sigma_m, loss=loss)
+                          range_sigma_m=range_sigma_m, loss=loss, tag_height_sigma_m=tag_height_sigma_m)
     return UwbFix(
         solution=mirror.solution, used_mask=weights > 0, nlos_mask=nlos | wild,
         los_only=los_only & ~consensus.inconsistent, mirror=mirror,
@@ -392,6 +397,7 @@ class ScreenedUwb(_RangingMethod):
         ranges, rx, fp = batch.ranges_m, batch.rx_power_dbm, batch.fp_power_dbm
         window = batch.nlos_probability if np.isfinite(batch.nlos_probability).any() else None
         common = dict(rx_power_dbm=rx, fp_power_dbm=fp, tag_height_m=batch.tag_height_m,
+                      tag_height_sigma_m=batch.tag_height_sigma_m,
                       range_sigma_m=batch.sigma_or(self.range_sigma_m),
                       power_threshold_db=self.nlos_power_threshold_db)
         if self.rule_only:

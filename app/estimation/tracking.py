@@ -54,7 +54,7 @@ from scipy.stats import chi2
 
 from app.estimation.trilateration import SolveStatus, solve_ranges
 
-__all__ = ["TrackerSettings", "TrackUpdate", "PositionTracker"]
+__all__ = ["TrackerSettings", "TrackUpdate", "PositionTracker", "HEIGHT_WALK_M2_PER_S", "height_filter"]
 
 # Slot states.
 _FREE, _PENDING, _TRACKING = 0, 1, 2
@@ -193,6 +193,51 @@ def _kalman_update(x, P, y, H, R):
 
 
 # --------------------------------------------------------------------------- validation
+
+
+#: Process noise of a tag's height between fixes (m^2/s, a random walk): after 1 s without a
+#: 3D fix a known height is worth +-0.22 m, after 5 s +-0.5 m (a drone climbing, a tag lifted
+#: from a desk to a shelf).
+HEIGHT_WALK_M2_PER_S = 0.05
+
+
+def height_filter(
+    z_m: np.ndarray,
+    var_m2: np.ndarray,
+    dt_s: np.ndarray,
+    z_obs_m: np.ndarray | None = None,
+    obs_var_m2: np.ndarray | None = None,
+    *,
+    q_m2_per_s: float = HEIGHT_WALK_M2_PER_S,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One step of the scalar random-walk Kalman filter of tag heights, batched.
+
+    Predict ``P = P + q dt``; then, where ``z_obs_m`` is finite (the z of a 3D fix with
+    variance ``obs_var_m2``), update ``K = P / (P + R)``, ``z = z + K (z_obs - z)``,
+    ``P = (1 - K) P``. A first height (``var_m2`` inf) takes the observation as it is.
+
+    Parameters
+    ----------
+    z_m, var_m2, dt_s : (n,) float, the heights, their variances and the time since them.
+    z_obs_m, obs_var_m2 : (n,) float or None (predict only), NaN where there is no observation.
+
+    Returns
+    -------
+    (z_m, var_m2) : (n,) float each.
+    """
+    z = np.asarray(z_m, dtype=float).copy()
+    P = np.asarray(var_m2, dtype=float) + float(q_m2_per_s) * np.maximum(np.asarray(dt_s, dtype=float), 0.0)
+    if z_obs_m is None:
+        return z, P
+    zo = np.asarray(z_obs_m, dtype=float)
+    R = np.asarray(obs_var_m2, dtype=float)
+    seen = np.isfinite(zo) & np.isfinite(R)
+    first = seen & ~np.isfinite(P)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        K = np.where(seen & ~first, P / (P + R), 0.0)
+    z = np.where(first, zo, z + K * np.where(seen, zo - z, 0.0))
+    P = np.where(first, R, (1.0 - K) * P)
+    return z, P
 
 
 def _as_ids(track_ids) -> list[str]:

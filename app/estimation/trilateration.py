@@ -40,6 +40,7 @@ __all__ = [
     "solve_ranges",
     "crlb_rmse_2d",
     "variance_factor",
+    "vertical_sigma_m",
     "weighted_centroid",
 ]
 
@@ -50,6 +51,10 @@ _MAX_CONDITION = 1e10
 _MIN_SPREAD_RATIO = 1e-3
 # "auto" solves in 3D only when the used anchors span more than this height.
 _MIN_Z_SPREAD_3D_M = 1.0
+# Used anchors whose heights differ by less than this lie in one horizontal plane: a 3D fix
+# and its reflection across that plane fit alike, and the fix is kept on the side of the
+# tag's prior height.
+_PLANE_Z_SPREAD_M = 1e-3
 _MIN_DISTANCE_M = 1e-12
 
 
@@ -83,6 +88,9 @@ class RangeSolution:
         The a-posteriori scale of the covariance (see ``variance_factor``); 1 where the
         residuals are consistent with ``range_sigma_m`` or the covariance is the prior's
         (``covariance="prior"``); NaN where the covariance is NaN.
+    z_sigma_m : (n,) float
+        1-sigma of z: ``sqrt(cov_zz)`` of a 3D fix; the given ``tag_height_sigma_m`` of a 2D
+        fix (z is then that height); NaN where no height sigma was given or the fix failed.
     """
 
     position_m: np.ndarray
@@ -94,6 +102,7 @@ class RangeSolution:
     n_iterations: np.ndarray
     dimension: np.ndarray
     variance_factor: np.ndarray
+    z_sigma_m: np.ndarray
 
     @property
     def accuracy_m(self) -> np.ndarray:
@@ -510,8 +519,10 @@ def _gram(ev: _Evaluation, rw: np.ndarray) -> tuple[np.ndarray, ...]:
     return xx, xy, _sum0(wx, ev.uz), yy, _sum0(wy, ev.uz), _sum0(wz, ev.uz)
 
 
-def _lm_step(ev: _Evaluation, w: np.ndarray, lam: np.ndarray):
-    """Damped Gauss-Newton step (sx, sy, sz); sz is None in 2D. Non-finite steps are 0."""
+def _lm_step(ev: _Evaluation, w: np.ndarray, lam: np.ndarray, prior_z=None):
+    """Damped Gauss-Newton step (sx, sy, sz); sz is None in 2D. Non-finite steps are 0.
+
+    ``prior_z``: (w_z, z - z_0) of a height prior in 3D (a pseudo-observation of z)."""
     rw = w if ev.rw is None else ev.rw
     xx, xy, xz, yy, yz, zz = _gram(ev, rw)
     gx, gy = _sum0(ev.rr, ev.ux), _sum0(ev.rr, ev.uy)
@@ -534,7 +545,12 @@ def _lm_step(ev: _Evaluation, w: np.ndarray, lam: np.ndarray):
             s[bad | ~np.isfinite(s)] = 0.0
             np.negative(s, out=s)
         return sx, sy, None
-    g = (gx, gy, _sum0(ev.rr, ev.uz))
+    gz = _sum0(ev.rr, ev.uz)
+    if prior_z is not None:
+        wz, rz = prior_z
+        zz = zz + wz
+        gz = gz + wz * rz
+    g = (gx, gy, gz)
     steps = _solve_sym3((a, xy, xz, d, yz, zz * damp + tiny), g)
     for s in steps:
         s[~np.isfinite(s)] = 0.0
@@ -542,11 +558,13 @@ def _lm_step(ev: _Evaluation, w: np.ndarray, lam: np.ndarray):
     return steps
 
 
-def _lm_chunk(anc, p, d, w, two_d, loss, scale, max_iterations, tol):
+def _lm_chunk(anc, p, d, w, two_d, loss, scale, max_iterations, tol, prior=None):
     """Levenberg-Marquardt on one chunk of reports (all 2D or all 3D).
 
-    p : (c, 3) starting points; d, w : (m, c). Returns (qx, qy, qz), the evaluation at
-    them (all c columns), the iterations taken and whether each row converged.
+    p : (c, 3) starting points; d, w : (m, c). ``prior`` (3D only): (z_0, w_z), (c,) each,
+    a pseudo-observation ``z = z_0`` of weight ``w_z`` added to each cost (MAP with a
+    Gaussian height prior). Returns (qx, qy, qz), the evaluation at them (all c columns),
+    the iterations taken and whether each row converged.
     """
     c = d.shape[1]
     qx, qy, qz = p[:, 0].copy(), p[:, 1].copy(), p[:, 2].copy()
@@ -556,7 +574,12 @@ def _lm_chunk(anc, p, d, w, two_d, loss, scale, max_iterations, tol):
         dz2 = dz * dz
     n_iter = np.zeros(c, dtype=np.int64)
     converged = np.zeros(c, dtype=bool)
+    z0 = wz = None
+    if prior is not None and not two_d:
+        z0, wz = prior
     ev = _Evaluation(anc, qx, qy, qz, d, dz2, w, loss, scale)
+    if wz is not None:
+        ev.cost = ev.cost + wz * (qz - z0) ** 2
     lam = np.full(c, 1e-3)
     sub = None  # chunk columns of the work arrays once compacted (None: all, in order)
     active = np.ones(c, dtype=bool)
@@ -565,7 +588,7 @@ def _lm_chunk(anc, p, d, w, two_d, loss, scale, max_iterations, tol):
     for _ in range(int(max_iterations)):
         if n_active == 0:
             break
-        sx, sy, sz = _lm_step(ev, w, lam)
+        sx, sy, sz = _lm_step(ev, w, lam, None if wz is None else (wz, qz - z0))
         if n_active < active.size:  # frozen rows: a zero step
             frozen = ~active
             sx[frozen] = 0.0
@@ -575,6 +598,8 @@ def _lm_chunk(anc, p, d, w, two_d, loss, scale, max_iterations, tol):
         tx, ty = qx + sx, qy + sy
         tz = qz if sz is None else qz + sz
         ev_new = _Evaluation(anc, tx, ty, tz, d, dz2, w, loss, scale)
+        if wz is not None:
+            ev_new.cost = ev_new.cost + wz * (tz - z0) ** 2
         accept = ev_new.cost <= ev.cost
         if not accept.all():
             reject = np.flatnonzero(~accept)
@@ -607,6 +632,8 @@ def _lm_chunk(anc, p, d, w, two_d, loss, scale, max_iterations, tol):
             w, d = np.take(w, keep, axis=1), np.take(d, keep, axis=1)
             if dz2 is not None:
                 dz2 = np.take(dz2, keep, axis=1)
+            if wz is not None:
+                z0, wz = z0[keep], wz[keep]
             ev = ev.take(keep)
             active = np.ones(keep.size, dtype=bool)
     out_ev, out_q = _store(ev, (qx, qy, qz), sub, out_ev, out_q)
@@ -696,6 +723,7 @@ def solve_ranges(
     *,
     weights: np.ndarray | None = None,
     tag_height_m: float | np.ndarray = 1.0,
+    tag_height_sigma_m: float | np.ndarray | None = None,
     dimension: Literal["auto", "2d", "3d"] = "auto",
     range_sigma_m: float = 0.05,
     loss: Literal["linear", "huber", "soft_l1"] = "linear",
@@ -720,10 +748,25 @@ def solve_ranges(
         weight means the range is not used. A weight w means a range standard deviation of
         ``range_sigma_m / sqrt(w)``.
     tag_height_m : float or (n,) float
-        z of the tag in 2D mode (the residual still uses the 3D distance).
+        z of the tag in 2D mode (the residual still uses the 3D distance); with
+        ``tag_height_sigma_m``, the prior height.
+    tag_height_sigma_m : float, (n,) float >= 0 or None
+        1-sigma of ``tag_height_m`` (0: the height is known). Given, "auto" decides per
+        report whether the ranges observe z better than the prior does, and a 2D fix carries
+        the height's uncertainty (see ``_height_error_covariance``); None: the rule below.
     dimension : "auto", "2d" or "3d"
-        "auto": 3D only where the used anchors span more than 1 m in height and there are
-        >= 4 ranges; otherwise 2D with z fixed, since coplanar anchors leave z unobservable.
+        "auto" without ``tag_height_sigma_m``: 3D only where the used anchors span more than
+        1 m in height and there are >= 4 ranges; otherwise 2D with z fixed.
+        "auto" with ``tag_height_sigma_m``: every report is solved in 2D at its prior height
+        first; where it has >= 4 ranges and the vertical sigma a 3D fix would have there
+        (``range_sigma_m * VDOP``, from the 3D Jacobian) is below the prior's, it is solved
+        in 3D from that fix, and the 3D fix stands where its own posterior sigma of z is
+        still below the prior's. To first order this minimises the horizontal error too: the
+        xy marginal of a 3D fix is the fixed-height covariance plus ``v v^T var(z)``
+        (``v = dp/dz``, the Schur complement), the 2D fix's the same with the prior's
+        ``var(z)``. This holds for anchors all at one height as well, where z is observed
+        through the tag's offset from the anchors' plane (``dz / d`` per range) and the 3D
+        fix is kept on the prior's side of that plane.
     range_sigma_m : float > 0
         Standard deviation of a unit-weight range; the floor of the covariance scale.
     loss : "linear", "huber" or "soft_l1"
@@ -770,13 +813,56 @@ def solve_ranges(
         if p0.shape != (n, 3):
             raise ValueError(f"Expected initial_position_m of shape ({n}, 3), got {p0.shape}")
 
+    height_sigma = None
+    if tag_height_sigma_m is not None:
+        height_sigma = _as_per_report(tag_height_sigma_m, n, "tag_height_sigma_m")
+        if not (np.isfinite(height_sigma) & (height_sigma >= 0)).all():
+            raise ValueError(f"Expected finite tag_height_sigma_m >= 0, got minimum {np.min(height_sigma)}")
+
     used = np.isfinite(ranges) & (w > 0)
     w = used.astype(float) if weights is None else np.where(used, w, 0.0)
     d = np.where(used, ranges, 0.0)
-    three_d = _choose_dimension(anchors, used, dimension)
+    by_height = height_sigma is not None and dimension == "auto"
+    three_d = _choose_dimension(anchors, used, "2d" if by_height else dimension)
     status = _geometry_status(anchors, used, three_d)
     n_ranges = used.sum(axis=1)
+    solved = _solve_rows(anchors, ranges, used, w, d, height, p0, three_d, status, n_ranges,
+                         loss, scale, sigma, max_iterations, tol, covariance == "posterior")
+    if by_height:
+        solved, three_d = _by_height(anchors, ranges, used, w, d, height, height_sigma, solved, three_d,
+                                     n_ranges, loss, scale, sigma, max_iterations, tol, covariance == "posterior")
+    position, cov, status_out, gdop, rms, n_iter, factor = solved
+    fine = (status_out == SolveStatus.OK) | (status_out == SolveStatus.NOT_CONVERGED)
+    z_sigma = np.where(three_d, np.sqrt(np.maximum(cov[:, 2, 2], 0.0)),
+                       np.nan if height_sigma is None else height_sigma)
+    z_sigma[~fine] = np.nan
+    if height_sigma is not None:
+        # A 2D fix at an uncertain height: the horizontal covariance carries that height's error.
+        two = np.flatnonzero(fine & ~three_d & (height_sigma > 0))
+        if two.size:
+            cov[two, :2, :2] += _height_error_covariance(anchors, position[two], used[two], w[two],
+                                                         height_sigma[two])
 
+    return RangeSolution(
+        position_m=position,
+        covariance_m2=cov,
+        status=status_out.astype(np.int8),
+        residual_rms_m=rms,
+        gdop=gdop,
+        n_ranges=n_ranges.astype(np.int64),
+        n_iterations=n_iter,
+        dimension=np.where(three_d, 3, 2).astype(np.int8),
+        variance_factor=factor,
+        z_sigma_m=z_sigma,
+    )
+
+
+def _solve_rows(anchors, ranges, used, w, d, height, p0, three_d, status, n_ranges,
+                loss, scale, sigma, max_iterations, tol, posterior, prior_w=None):
+    """The OK rows of ``status`` solved in chunks, 2D and 3D apart; returns (position, cov,
+    status, gdop, rms, n_iterations, variance_factor) for all rows. ``prior_w`` (n,) or
+    None: 3D rows are MAP fixes with the pseudo-observation ``z = height`` of that weight."""
+    n = ranges.shape[0]
     position = np.full((n, 3), np.nan)
     cov = np.full((n, 3, 3), np.nan)
     gdop = np.full(n, np.nan)
@@ -796,35 +882,140 @@ def solve_ranges(
                 out = _solve_chunk(
                     anchors, anc, ranges[rows], used[rows], w[rows], d[rows], height[rows],
                     None if p0 is None else p0[rows], three, n_ranges[rows],
-                    loss, scale, sigma, max_iterations, tol, covariance == "posterior",
+                    loss, scale, sigma, max_iterations, tol, posterior,
+                    None if prior_w is None else prior_w[rows],
                 )
                 (position[rows], cov[rows], status_out[rows], gdop[rows], rms[rows],
                  n_iter[rows], factor[rows]) = out
+    return position, cov, status_out, gdop, rms, n_iter, factor
 
-    return RangeSolution(
-        position_m=position,
-        covariance_m2=cov,
-        status=status_out.astype(np.int8),
-        residual_rms_m=rms,
-        gdop=gdop,
-        n_ranges=n_ranges.astype(np.int64),
-        n_iterations=n_iter,
-        dimension=np.where(three_d, 3, 2).astype(np.int8),
-        variance_factor=factor,
-    )
+
+def vertical_sigma_m(
+    anchor_positions_m: np.ndarray,
+    position_m: np.ndarray,
+    used_mask: np.ndarray,
+    *,
+    weights: np.ndarray | None = None,
+    range_sigma_m: float,
+) -> np.ndarray:
+    """1-sigma of z a 3D fix at ``position_m`` would have: ``range_sigma_m * VDOP``.
+
+    ``VDOP = sqrt(((J^T W J)^-1)_zz)`` with J the (n_used, 3) unit vectors anchor -> tag
+    (the CRLB of z at that point, METHODS.md "Physical limit" in 3D). The z column of J is
+    ``dz_i / d_i``: z is observed through the anchors' spread in height and the tag's
+    offset from them, against the horizontal distances; anchors all at the tag's height
+    leave it unobservable (inf).
+
+    Parameters
+    ----------
+    anchor_positions_m : (m, 3) float
+    position_m : (n, 3) float
+    used_mask : (n, m) bool
+    weights : (n, m) float or None (1 for every used range)
+    range_sigma_m : float > 0
+
+    Returns
+    -------
+    sigma_z_m : (n,) float, inf where J^T W J is singular.
+    """
+    anchors = _as_anchors(anchor_positions_m)
+    sigma = _check_positive(range_sigma_m, "range_sigma_m")
+    p = np.atleast_2d(np.asarray(position_m, dtype=float))
+    used = np.asarray(used_mask, dtype=bool)
+    w = used.astype(float) if weights is None else np.where(used, np.asarray(weights, dtype=float), 0.0)
+    diff = p[:, None, :] - anchors[None, :, :]
+    dist = np.maximum(np.linalg.norm(diff, axis=2), _MIN_DISTANCE_M)
+    u = diff / dist[..., None]
+    wu = w[..., None] * u
+    H = np.einsum("nmi,nmj->nij", wu, u)
+    S = (H[:, 0, 0], H[:, 0, 1], H[:, 0, 2], H[:, 1, 1], H[:, 1, 2], H[:, 2, 2])
+    (_, _, _, _, _, izz), _ = _inv_sym3(S)
+    cond = _cond3(S)
+    with np.errstate(invalid="ignore"):
+        out = sigma * np.sqrt(np.maximum(izz, 0.0))
+    return np.where(np.isfinite(out) & (cond < _MAX_CONDITION), out, np.inf)
+
+
+def _by_height(anchors, ranges, used, w, d, height, height_sigma, solved, three_d, n_ranges,
+               loss, scale, sigma, max_iterations, tol, posterior):
+    """"auto" with a height prior: 3D where it observes z better than the prior (see
+    ``solve_ranges``); returns the updated solution arrays and dimensions."""
+    position, cov, status, gdop, rms, n_iter, factor = (a.copy() for a in solved)
+    ok = (status == SolveStatus.OK) & (n_ranges >= 4) & (height_sigma > 0)
+    rows = np.flatnonzero(ok)
+    if not rows.size:
+        return solved, three_d
+    predicted = vertical_sigma_m(anchors, position[rows], used[rows], weights=w[rows], range_sigma_m=sigma)
+    rows = rows[predicted < height_sigma[rows]]
+    if not rows.size:
+        return solved, three_d
+    start = position[rows]
+    out = _solve_rows(anchors, ranges[rows], used[rows], w[rows], d[rows], height[rows], start,
+                      np.ones(rows.size, dtype=bool), np.zeros(rows.size, dtype=np.int8), n_ranges[rows],
+                      loss, scale, sigma, max_iterations, tol, posterior,
+                      prior_w=(sigma / height_sigma[rows]) ** 2)
+    p3, c3, s3 = out[0], out[1], out[2]
+    # Anchors in one horizontal plane: the fix and its reflection fit alike; keep the prior's side.
+    zu = np.where(used[rows], anchors[None, :, 2], np.nan)
+    z_lo, z_hi = np.nanmin(zu, axis=1), np.nanmax(zu, axis=1)
+    plane = 0.5 * (z_lo + z_hi)
+    flip = ((z_hi - z_lo) < _PLANE_Z_SPREAD_M) & (np.sign(p3[:, 2] - plane) != np.sign(height[rows] - plane))
+    if flip.any():
+        p3[flip, 2] = 2 * plane[flip] - p3[flip, 2]
+        c3[flip, 0:2, 2] *= -1
+        c3[flip, 2, 0:2] *= -1
+    keep = (s3 == SolveStatus.OK) & (np.sqrt(np.maximum(c3[:, 2, 2], 0.0)) < height_sigma[rows])
+    take = rows[keep]
+    for full, part in zip((position, cov, status, gdop, rms, n_iter, factor), out):
+        full[take] = part[keep]
+    three_d = three_d.copy()
+    three_d[take] = True
+    return (position, cov, status, gdop, rms, n_iter, factor), three_d
+
+
+def _height_error_covariance(anchors, position, used, w, height_sigma):
+    """(k, 2, 2) horizontal covariance a 2D fix owes to its assumed height's error.
+
+    A height error e (true z = assumed + e) lengthens range i by ``(dz_i e + e^2 / 2) / d_i``
+    to second order (``dz_i`` = assumed z - anchor z, ``d_i`` the range at the fix), and the
+    fix moves by ``K`` times that, ``K = (J^T W J)^-1 J^T W`` (J: the horizontal unit
+    vectors). With ``E[e^2] = s^2``, ``E[e^3] = 0``, ``E[e^4] = 3 s^4`` (Gaussian) that is
+    ``s^2 v1 v1^T + 3/4 s^4 v2 v2^T``, ``v1 = K (dz / d)``, ``v2 = K (1 / d)``: the
+    geometry effect of the first order, and the ``e^2 / (2 h)`` of a tag near the anchors'
+    height, where the first order vanishes.
+    """
+    diff = position[:, None, :] - anchors[None, :, :]
+    dist = np.maximum(np.linalg.norm(diff, axis=2), _MIN_DISTANCE_M)
+    ux, uy = diff[..., 0] / dist, diff[..., 1] / dist
+    wu = np.where(used, w, 0.0)
+    a, b, c = (wu * ux * ux).sum(1), (wu * ux * uy).sum(1), (wu * uy * uy).sum(1)
+    det = a * c - b * b
+    g = diff[..., 2] / dist
+    q = 1.0 / dist
+    out = np.zeros((position.shape[0], 2, 2))
+    s2 = height_sigma**2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for vec, scale in ((g, s2), (q, 0.75 * s2 * s2)):
+            fx, fy = (wu * ux * vec).sum(1), (wu * uy * vec).sum(1)
+            vx, vy = (c * fx - b * fy) / det, (a * fy - b * fx) / det
+            v = np.nan_to_num(np.column_stack([vx, vy]))
+            out += scale[:, None, None] * v[:, :, None] * v[:, None, :]
+    return out
 
 
 def _solve_chunk(anchors, anc, ranges, used, w, d, height, p0, three, n_ranges,
-                 loss, scale, sigma, max_iterations, tol, posterior):
-    """Start, iterate and finish one chunk of OK reports of one dimension."""
+                 loss, scale, sigma, max_iterations, tol, posterior, prior_w=None):
+    """Start, iterate and finish one chunk of OK reports of one dimension; ``prior_w`` (c,)
+    (3D only): the weight of the pseudo-observation ``z = height`` (see ``_lm_chunk``)."""
     c = ranges.shape[0]
     three_d = np.full(c, three)
     p = _starting_points(anchors, ranges, used, height, three_d, p0)
     wT, dT = np.ascontiguousarray(w.T), np.ascontiguousarray(d.T)  # (m, c), see _Evaluation
+    prior = None if prior_w is None or not three else (np.asarray(height, dtype=float), prior_w)
     (px, py, pz), ev, n_iter, converged = _lm_chunk(
-        anc, p, dT, wT, not three, loss, scale, max_iterations, tol
+        anc, p, dT, wT, not three, loss, scale, max_iterations, tol, prior
     )
-    return _finish(px, py, pz, ev, wT, three, converged, n_ranges, n_iter, sigma, posterior)
+    return _finish(px, py, pz, ev, wT, three, converged, n_ranges, n_iter, sigma, posterior, prior)
 
 
 def _starting_points(anchors, ranges, used, height, three_d, p0):
@@ -853,11 +1044,17 @@ def _starting_points(anchors, ranges, used, height, three_d, p0):
     return p
 
 
-def _finish(px, py, pz, ev, wT, three, converged, n_ranges, n_iter, sigma, posterior):
-    """Statuses, covariance, DOP and residuals of one chunk at its last iterate."""
+def _finish(px, py, pz, ev, wT, three, converged, n_ranges, n_iter, sigma, posterior, prior=None):
+    """Statuses, covariance, DOP and residuals of one chunk at its last iterate; a height
+    ``prior`` (z_0, w_z) is one more observation (of z) in the covariance and its factor."""
     c = px.size
     rw = wT if ev.rw is None else ev.rw
     H = _gram(ev, rw)
+    prior_ss, prior_n = 0.0, 0
+    if prior is not None:
+        z0, wz = prior
+        H = (*H[:5], H[5] + wz)
+        prior_ss, prior_n = wz * (pz - z0) ** 2, 1
     if three:
         cond = _cond3(H)
     else:
@@ -871,7 +1068,8 @@ def _finish(px, py, pz, ev, wT, three, converged, n_ranges, n_iter, sigma, poste
 
     r2 = ev.r**2
     if posterior:
-        factor = variance_factor(_sum0(rw, r2), n_ranges - (3 if three else 2), range_sigma_m=sigma)
+        factor = variance_factor(_sum0(rw, r2) + prior_ss, n_ranges + prior_n - (3 if three else 2),
+                                 range_sigma_m=sigma)
     else:
         factor = np.ones(c)
     one = 0.0 if three else 1.0  # unit z diagonal for 2D rows; their z row/col is zeroed
@@ -1001,6 +1199,9 @@ def estimate_from_solution(sol: RangeSolution, used_mask: np.ndarray, nlos_mask:
     position = np.where(ok[:, None], sol.position_m, np.nan)
     covariance = np.where(ok[:, None, None], sol.covariance_m2[:, :2, :2], np.nan)
     n = ok.size
+    z_sigma = np.where(ok, sol.z_sigma_m, np.nan)
+    if np.isfinite(z_sigma).any():  # the 1-sigma of z (3D fix or uncertain height); CONTRACT §4 has no field
+        extra_quality = {"z_sigma_m": z_sigma, **(extra_quality or {})}
     return Estimate(
         position_m=position, covariance_m2=covariance, status=sol.status.astype(np.int8),
         method=np.broadcast_to(np.asarray(labels, dtype=object), (n,)).copy(),

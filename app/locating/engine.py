@@ -45,7 +45,7 @@ from app.estimation.los_classifiers import DiagnosticsClassifier, NlosBiasModel,
 from app.estimation.methods import ESTIMATORS, METHODS, NLOS_CLASSIFIERS, build
 from app.estimation.nlos import DEFAULT_POWER_THRESHOLD_DB, nlos_from_power
 from app.estimation.ranging_noise import RangingNoise
-from app.estimation.tracking import PositionTracker, TrackerSettings
+from app.estimation.tracking import PositionTracker, TrackerSettings, height_filter
 from app.locating.reports import Fix, Report, UwbReport, WifiScanReport, ZoneEvent
 from app.locating.site_model import FloorModel, SiteModel
 
@@ -64,6 +64,10 @@ REASONS = {SolveStatus.NO_SIGNAL: "no_ap_in_common", SolveStatus.NOT_FITTED: "no
 class EngineSettings:
     method: str = "auto"
     default_tag_height_m: float = 1.0
+    # 1-sigma of the default height (tags that give none) and of a given one (CONTRACT §3's
+    # height_m, the deployment's tag height); see ``_heights``.
+    default_tag_height_sigma_m: float = 0.5
+    tag_height_sigma_m: float = 0.0
     range_sigma_m: float = 0.05
     # Each floor's ranging sigma estimated from its own redundant fixes
     # (:mod:`app.estimation.ranging_noise`), ``range_sigma_m`` only until it is in.
@@ -121,6 +125,8 @@ class EngineSettings:
         return cls(
             method=method or settings.method,
             default_tag_height_m=settings.default_tag_height_m,
+            default_tag_height_sigma_m=settings.default_tag_height_sigma_m,
+            tag_height_sigma_m=settings.tag_height_sigma_m,
             range_sigma_m=settings.range_sigma_m,
             range_sigma_estimate=settings.range_sigma_estimate,
             nlos_power_threshold_db=settings.nlos_power_threshold_db,
@@ -299,6 +305,8 @@ class _TagState:
     # seed 001's SVM classifies when a report does not carry its own ``samples_m``.
     ranges: dict[str, deque] = field(default_factory=dict)
     tracks: set = field(default_factory=set)
+    # The tag's height as its 3D fixes tell it (tags that give none): (z_m, var_m2, t_s).
+    height: tuple | None = None
 
 
 class Engine:
@@ -506,7 +514,7 @@ class MethodEngine:
             floor_of = np.where(votes.max(axis=1) > 0, np.argmax(votes[:, layout.vote_order], axis=1), -1)
             floor_of = np.where(floor_of >= 0, layout.vote_order[np.maximum(floor_of, 0)], -1)
         rows.fail(index[floor_of < 0], "no_anchor_on_floor")
-        heights = self._heights(model, batch)
+        heights, height_sigmas, given = self._heights(model, batch, sigmas=True)
         trained = self._trained[model.site_id]
         svm = trained.window_svm if trained is not None else None
         use_windows = self.settings.nlos_classifier == "window_svm" and svm is not None
@@ -523,13 +531,15 @@ class MethodEngine:
             rx_f, fp_f, raw_f = rx_dbm[local][:, cols], fp_dbm[local][:, cols], ranges[local][:, cols]
             for start, stop, sigma in self._range_sigma(model, floor, r_f, rx_f, fp_f, heights[local]):
                 seg = slice(start, stop)
-                inputs = RangeBatch(r_f[seg], rx_f[seg], fp_f[seg], heights[local][seg], p_window[seg], sigma)
+                inputs = RangeBatch(r_f[seg], rx_f[seg], fp_f[seg], heights[local][seg], p_window[seg], sigma,
+                                    height_sigmas[local][seg])
                 est = self._chain(model, floor_id, inputs, raw_ranges=raw_f[seg])
                 rows.range_sigma_m[index[local][seg]] = np.nan if sigma is None else sigma
                 rows.put(index[local][seg], est, floor=floor_id, column_ids=floor.anchor_ids,
                          heights=heights[local][seg])
             if self._online_updates(model):
                 self._online(model, floor, index[local], raw_f, heights[local], rows)
+        self._track_heights(batch, index, height_sigmas, given, rows)
 
     def _range_sigma(self, model: SiteModel, floor: FloorModel, ranges_m, rx_dbm, fp_dbm, heights) -> list:
         """Segments ``(start, stop, sigma_m)`` of the floor's rows: the ranging sigma
@@ -591,20 +601,60 @@ class MethodEngine:
                 distances_m=[round(float(v), 4) for v in vector], x_m=float(rows.xy[i, 0]), y_m=float(rows.xy[i, 1]),
                 max_per_zone=int(limit)))
 
-    def _heights(self, model: SiteModel, batch: list) -> np.ndarray:
+    def _heights(self, model: SiteModel, batch: list, *, sigmas: bool = False):
         """(n,) each report's tag height: the report's own (CONTRACT §3: an altimeter's), else
-        the deployment's for the tag, else LOCUS_DEFAULT_TAG_HEIGHT_M."""
+        the deployment's for the tag, else the tag's tracked height (its recent 3D fixes,
+        ``_track_heights``) while that is surer than the default, else
+        LOCUS_DEFAULT_TAG_HEIGHT_M. With ``sigmas``: (heights, their 1-sigmas, given), the
+        sigma LOCUS_TAG_HEIGHT_SIGMA_M for a given height, the tracked one's own, or
+        LOCUS_DEFAULT_TAG_HEIGHT_SIGMA_M; ``given`` (n,) bool marks the given heights."""
         default = self.settings.default_tag_height_m
-        if not model.tag_heights_m:
-            heights = np.full(len(batch), default)
-        else:
-            get = model.tag_heights_m.get
-            heights = np.fromiter((get(r.tag_id, default) for r in batch), dtype=float, count=len(batch))
+        n = len(batch)
+        heights = np.full(n, default)
+        given = np.zeros(n, dtype=bool)
+        declared = model.tag_heights_m
         for k, report in enumerate(batch):
             own = getattr(report, "height_m", None)  # WiFi scans carry none
+            if own is None:
+                own = declared.get(report.tag_id) if declared else None
             if own is not None:
-                heights[k] = own
-        return heights
+                heights[k], given[k] = own, True
+        if not sigmas:
+            return heights
+        spread = np.where(given, self.settings.tag_height_sigma_m, self.settings.default_tag_height_sigma_m)
+        default_var = self.settings.default_tag_height_sigma_m ** 2
+        for k in np.flatnonzero(~given).tolist():
+            state = self._tags.get(batch[k].tag_id)
+            if state is None or state.height is None:
+                continue
+            z, var, t = state.height
+            z, var = height_filter(np.array([z]), np.array([var]), np.array([batch[k].timestamp_s - t]))
+            if var[0] < default_var:
+                heights[k], spread[k] = z[0], np.sqrt(var[0])
+        return heights, spread, given
+
+    def _track_heights(self, batch: list, index: np.ndarray, height_sigmas: np.ndarray, given: np.ndarray,
+                       rows: _Rows) -> None:
+        """The heights of tags that give none, from their 3D fixes (those whose z sigma beats
+        the prior's): one scalar Kalman step per fix (``tracking.height_filter``)."""
+        z_sigma = rows.quality.get("z_sigma_m")
+        if z_sigma is None:
+            return
+        zs = z_sigma[index].astype(float)
+        seen = np.flatnonzero(~given & rows.ok[index] & np.isfinite(zs) & (zs < height_sigmas))
+        for k in seen.tolist():
+            report = batch[k]
+            state = self._state(report.tag_id, report.timestamp_s)
+            i = int(index[k])
+            if state.height is None:
+                state.height = (float(rows.z[i]), float(zs[k]) ** 2, report.timestamp_s)
+                continue
+            z, var, t = state.height
+            if report.timestamp_s < t:
+                continue
+            z, var = height_filter(np.array([z]), np.array([var]), np.array([report.timestamp_s - t]),
+                                   np.array([rows.z[i]]), np.array([float(zs[k]) ** 2]))
+            state.height = (float(z[0]), float(var[0]), report.timestamp_s)
 
     def _chain(self, model: SiteModel, floor_id: str, inputs: RangeBatch, *, raw_ranges: np.ndarray) -> Estimate:
         """The method's ranging estimators in turn, each on the rows the previous could not fix.

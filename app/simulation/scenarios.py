@@ -44,6 +44,8 @@ __all__ = [
     "survey_lines",
     "test_lines",
     "walk_lines",
+    "height_hall",
+    "flying_lines",
     "sample_in_polygon",
     "write_scenario",
     "write_jsonl",
@@ -270,6 +272,52 @@ def collinear_anchors(spread_m: float = 0.5) -> dict:
              _zone("north", "North side", _rect(0.0, 4.0, W, H), None)]
     return _deployment("collinear", "Collinear anchors (issue 10, mirror)", width=W, height=H,
                        floor_name="Corridor", walls=walls, anchors=anchors, aps=[], zones=zones, rps=[])
+
+
+def height_hall(*, anchor_z_m: float | tuple[float, ...] = 2.8) -> dict:
+    """Issue 10's height case: the open hall (14 x 9 m, 8 perimeter anchors, all LOS) with
+    the anchors at ``anchor_z_m`` (one height for all, or one per anchor in turn, e.g.
+    ``(0.5, 2.8)`` for half low and half high) and a tag that declares no height, so the
+    deployment's default tag height is all a 2D solve has. Test it with :func:`flying_lines`."""
+    doc = open_hall()
+    doc["site"] = {"id": "height-hall", "name": "Height hall (issue 10, tag height)"}
+    heights = (anchor_z_m,) if np.ndim(anchor_z_m) == 0 else tuple(anchor_z_m)
+    for i, a in enumerate(doc["anchors"]):
+        a["z_m"] = float(heights[i % len(heights)])
+    doc["tags"] = [{"id": "drone", "name": "Flying tag (no declared height)"}]
+    return doc
+
+
+def flying_lines(deployment: dict, *, rng: np.random.Generator, n_points: int = 300,
+                 z_range_m: tuple[float, float] = (0.1, 2.0), channel: UwbChannel | None = None,
+                 tag_id: str = "drone", t0_s: float = DEFAULT_T0_S, dt_s: float = 0.2) -> list[dict]:
+    """``uwb`` replay lines of a tag at random points of the deployment's zones, each at its
+    own height drawn uniformly from ``z_range_m`` (a drone, a tag on a forklift's mast):
+    the truth carries ``z_m``, the reports no ``height_m``. Each point is its own tag
+    (``{tag_id}-{i}``, as in :func:`test_lines`), so a tracker does not join the points."""
+    channel = channel or UwbChannel()
+    site = _Site(deployment)
+    floor = site.floors[0] if site.floors else "f0"
+    zl = [z for z in site.zones if z["floor"] == floor]
+    areas = np.array([polygon_area_m2(np.asarray(z["polygon"], float)) for z in zl])
+    counts = rng.multinomial(int(n_points), areas / areas.sum())
+    xy = np.vstack([sample_in_polygon(z["polygon"], c, rng) for z, c in zip(zl, counts)])
+    xy = xy[rng.permutation(xy.shape[0])]
+    z = rng.uniform(z_range_m[0], z_range_m[1], xy.shape[0])
+    anchors = site.anchors_on(floor, role="primary")
+    segs, _ = site.walls[floor]
+    obs = channel.simulate(np.column_stack([xy, z]), _anchor_xyz(anchors), segs, rng=rng)
+    lines = []
+    for i in range(xy.shape[0]):
+        ranges = [{"anchor_id": a["id"], "distance_m": _r(obs.ranges_m[i, j], 4),
+                   "rx_power_dbm": _r(obs.rx_power_dbm[i, j], 2), "fp_power_dbm": _r(obs.fp_power_dbm[i, j], 2)}
+                  for j, a in enumerate(anchors) if np.isfinite(obs.ranges_m[i, j])]
+        if ranges:
+            lines.append({"kind": "uwb", "tag_id": f"{tag_id}-{i}", "site_id": site.site_id,
+                          "timestamp": _r(t0_s + i * dt_s, 3), "gateway_id": "sim-gw", "seq": i, "ranges": ranges,
+                          "truth": {"x_m": _r(xy[i, 0], 4), "y_m": _r(xy[i, 1], 4), "z_m": _r(z[i], 3),
+                                    "floor": floor, "zone": site.zone_of(floor, xy[i])[0]}})
+    return lines
 
 
 def nlos_lobby() -> dict:

@@ -81,7 +81,7 @@ class Settings(BaseSettings):
     auto_register_tags: bool = Field(default=True, description="Register an unknown tag on the site its first report names.")
     default_tag_height_m: float = Field(default=1.0, ge=0.0, le=10.0, description="Height of tags that do not give theirs.")
     default_tag_height_sigma_m: float = Field(
-        default=0.5, ge=0.0, le=10.0,
+        default=0.3, ge=0.0, le=10.0,
         description="1-sigma of LOCUS_DEFAULT_TAG_HEIGHT_M for a tag that gives no height (in its report or the "
                     "deployment): UWB fixes are solved in 3D where the anchors observe z better than this, and a 2D "
                     "fix's accuracy_m carries the height's error; a tag's recent 3D heights stand in for it while "

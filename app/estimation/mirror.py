@@ -122,7 +122,15 @@ def check_mirror(anchor_positions_m: np.ndarray, ranges_m: np.ndarray, weights: 
     ss_fix, ss_alt = weighted_ss(p), weighted_ss(alt.position_m)
     d = alt.position_m[:, :2] - p[:, :2]
     sep = np.hypot(d[:, 0], d[:, 1])
-    acc = np.sqrt(np.maximum(sol.covariance_m2[todo, 0, 0] + sol.covariance_m2[todo, 1, 1], 0.0))
+    ranging_cov = sol.covariance_m2[todo, :2, :2]
+    if tag_height_sigma_m is not None:
+        # Distinct branches are told apart by the ranging noise: the error a wrong height
+        # adds moves both branches alike, and would otherwise hide an ambiguity near the line.
+        from app.estimation.trilateration import _height_error_covariance
+
+        ranging_cov = ranging_cov - _height_error_covariance(
+            anchor_positions_m, p, used[todo], np.where(used[todo], w, 0.0), np.asarray(tag_height_sigma_m)[todo])
+    acc = np.sqrt(np.maximum(ranging_cov[:, 0, 0] + ranging_cov[:, 1, 1], 0.0))
     distinct = (alt.status == SolveStatus.OK) & (sep > np.maximum(3.0 * acc, 0.05))
     swap = distinct & (ss_alt < ss_fix)
     delta = np.abs(ss_alt - ss_fix) / range_sigma_m**2

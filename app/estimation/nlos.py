@@ -116,7 +116,8 @@ def nlos_from_power(
 
 
 def _normalised_rms(sol: RangeSolution, range_sigma_m: float) -> np.ndarray:
-    """sqrt(SS / (n_ranges - 2)) / sigma; inf where the fit failed, 0 without redundancy."""
+    """sqrt(SS / (n_ranges - 2)) / sigma; inf where the fit failed, 0 without redundancy (a
+    3D fix with a height prior has n_ranges + 1 observations of 3 unknowns: n_ranges - 2 too)."""
     n_r = sol.n_ranges
     ss = sol.residual_rms_m**2 * n_r
     dof = n_r - 2
@@ -133,10 +134,13 @@ def nlos_from_residuals(
     range_sigma_m: float = 0.05,
     threshold_sigma: float = 3.0,
     min_ranges: int = 4,
+    tag_height_sigma_m: np.ndarray | None = None,
 ) -> np.ndarray:
     """NLOS ranges by residual consistency, for reports without channel diagnostics.
 
-    Fits all ranges of each report (2D, z = tag height); while the normalised residual RMS
+    Fits all ranges of each report (2D, z = tag height; with ``tag_height_sigma_m``, 3D
+    where the ranges observe z better than that, as ``solve_ranges`` decides, so a wrong
+    assumed height does not read as NLOS); while the normalised residual RMS
     ``sqrt(SS / (n - 2)) / range_sigma_m`` exceeds ``threshold_sigma`` and more than 3
     ranges remain, drops the range whose removal best restores consistency. All
     leave-one-out fits of a round (every inconsistent report x every remaining range) are
@@ -153,6 +157,7 @@ def nlos_from_residuals(
     threshold_sigma : float > 0
     min_ranges : int >= 4, reports with fewer ranges are not tested (no redundancy to
         tell which range is wrong).
+    tag_height_sigma_m : (n,) float >= 0 or None, the 1-sigma of ``tag_height_m``.
 
     Returns
     -------
@@ -166,19 +171,21 @@ def nlos_from_residuals(
         raise ValueError(f"Expected min_ranges >= 4, got {min_ranges}")
     n, m = ranges.shape
     height = np.broadcast_to(np.asarray(tag_height_m, dtype=float), (n,)).copy()
+    spread = None if tag_height_sigma_m is None else np.broadcast_to(
+        np.asarray(tag_height_sigma_m, dtype=float), (n,)).copy()
     current = np.isfinite(ranges)
     is_nlos = np.zeros((n, m), dtype=bool)
     rows = np.flatnonzero(current.sum(axis=1) >= int(min_ranges))
     if rows.size == 0:
         return is_nlos
 
-    def fit(rr: np.ndarray, mask: np.ndarray, h: np.ndarray, start=None) -> RangeSolution:
+    def fit(rr: np.ndarray, mask: np.ndarray, h: np.ndarray, start=None, s=None) -> RangeSolution:
         return solve_ranges(
-            anchors, np.where(mask, rr, np.nan), tag_height_m=h, dimension="2d",
-            range_sigma_m=sigma, initial_position_m=start,
+            anchors, np.where(mask, rr, np.nan), tag_height_m=h, dimension="2d" if s is None else "auto",
+            tag_height_sigma_m=s, range_sigma_m=sigma, initial_position_m=start,
         )
 
-    sol = fit(ranges[rows], current[rows], height[rows])
+    sol = fit(ranges[rows], current[rows], height[rows], s=None if spread is None else spread[rows])
     score = _normalised_rms(sol, sigma)
     position = sol.position_m
     while True:
@@ -190,7 +197,8 @@ def nlos_from_residuals(
         pair_row, pair_j = np.nonzero(current[rows])
         loo_mask = current[rows][pair_row]
         loo_mask[np.arange(pair_row.size), pair_j] = False
-        loo = fit(ranges[rows][pair_row], loo_mask, height[rows][pair_row], position[pair_row])
+        loo = fit(ranges[rows][pair_row], loo_mask, height[rows][pair_row], position[pair_row],
+                  None if spread is None else spread[rows][pair_row])
         loo_score = _normalised_rms(loo, sigma)
         predicted = np.linalg.norm(loo.position_m - anchors[pair_j], axis=1)
         left_out = ranges[rows[pair_row], pair_j] - predicted
@@ -311,7 +319,9 @@ def locate_uwb(
         height = np.broadcast_to(np.asarray(tag_height_m, dtype=float), (n,))
         screened = np.where(power_nlos[need], np.nan, ranges[need])
         resid_nlos = nlos_from_residuals(
-            anchors, screened, tag_height_m=height[need], range_sigma_m=range_sigma_m
+            anchors, screened, tag_height_m=height[need], range_sigma_m=range_sigma_m,
+            tag_height_sigma_m=None if tag_height_sigma_m is None else np.broadcast_to(
+                np.asarray(tag_height_sigma_m, dtype=float), (n,))[need],
         )
         nlos[need] |= resid_nlos & ~has_diag[need]
 

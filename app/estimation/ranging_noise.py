@@ -53,10 +53,29 @@ _PASSES = 4
 
 
 def normalised_residuals(anchor_positions_m: np.ndarray, ranges_m: np.ndarray, position_m: np.ndarray,
-                         used: np.ndarray) -> np.ndarray:
+                         used: np.ndarray, three_d: np.ndarray | None = None) -> np.ndarray:
     """(n, m) ``r_j / sqrt(1 - h_jj)`` of 2D fits at ``position_m`` (z fixed) over the ranges
-    ``used``; NaN where a range is not used or the fit has no redundancy (h_jj >= 1)."""
+    ``used``; NaN where a range is not used or the fit has no redundancy (h_jj >= 1). Rows
+    of ``three_d`` (n,) bool are 3D fits: the hat matrix of x, y and z (a height prior's
+    information left out, which errs towards a larger sigma)."""
     anchors = as_anchors(anchor_positions_m)
+    if three_d is not None and np.any(three_d):
+        out = np.full(np.shape(ranges_m), np.nan)
+        flat = ~np.asarray(three_d, dtype=bool)
+        if flat.any():
+            out[flat] = normalised_residuals(anchors, ranges_m[flat], position_m[flat], used[flat])
+        p, rr, uu = position_m[~flat], ranges_m[~flat], used[~flat]
+        diff = p[:, None, :] - anchors[None]
+        dist = np.linalg.norm(diff, axis=2)
+        u = np.where(uu[..., None], diff / np.maximum(dist, 1e-9)[..., None], 0.0)
+        G = np.einsum("nmi,nmj->nij", u, u)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ok = np.linalg.cond(G) < 1e10
+            Gi = np.linalg.inv(np.where(ok[:, None, None], G, np.eye(3)))
+            h = np.einsum("nmi,nij,nmj->nm", u, Gi, u)
+            z = (dist - rr) / np.sqrt(1.0 - h)
+        out[~flat] = np.where(uu & ok[:, None] & (h < 0.999) & np.isfinite(z), z, np.nan)
+        return out
     dist = np.linalg.norm(position_m[:, None, :] - anchors[None, :, :], axis=2)
     r = dist - ranges_m
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -79,17 +98,21 @@ def robust_sigma(z: np.ndarray) -> float:
 
 
 def redundant_residuals(anchor_positions_m: np.ndarray, ranges_m: np.ndarray, *, tag_height_m=1.0,
-                        exclude: np.ndarray | None = None, min_ranges: int = 4) -> np.ndarray:
+                        exclude: np.ndarray | None = None, min_ranges: int = 4,
+                        tag_height_sigma_m: np.ndarray | None = None) -> np.ndarray:
     """The normalised residuals (flat array) of 2D fits of the reports with at least
     ``min_ranges`` ranges not in ``exclude`` (for example the power rule's NLOS), after
     wild ranges are dropped (:func:`app.estimation.consensus.consistent_ranges`). At most
-    128 reports, evenly spread over the batch."""
+    128 reports, evenly spread over the batch. With ``tag_height_sigma_m`` (n,) the fits
+    are 3D where the ranges observe z better than the height prior (as the fixes are): a
+    wrong assumed height would otherwise read as ranging noise."""
     from app.estimation.consensus import consistent_ranges
 
     anchors = as_anchors(anchor_positions_m)
     ranges = as_ranges(ranges_m, anchors.shape[0])
     n = ranges.shape[0]
     height = as_per_report(tag_height_m, n, "tag_height_m")
+    spread = None if tag_height_sigma_m is None else as_per_report(tag_height_sigma_m, n, "tag_height_sigma_m")
     keep = np.isfinite(ranges) if exclude is None else np.isfinite(ranges) & ~np.asarray(exclude, dtype=bool)
     rows = np.flatnonzero(keep.sum(axis=1) >= int(min_ranges))
     if rows.size > _MAX_ROWS:
@@ -103,7 +126,8 @@ def redundant_residuals(anchor_positions_m: np.ndarray, ranges_m: np.ndarray, *,
     if not good.any():
         return np.zeros(0)
     r, used, h = r[good], used[good], height[rows][good]
-    z = _fit_residuals(anchors, np.where(used, r, np.nan), h)
+    s = None if spread is None else spread[rows][good]
+    z = _fit_residuals(anchors, np.where(used, r, np.nan), h, s)
     # Further passes: an NLOS range spreads its excess over the report's other residuals,
     # so the ranges the residual screen calls NLOS at the current estimate are left out and
     # the rest refitted, until the estimate settles (a screen at 3 sigma barely trims LOS
@@ -115,25 +139,26 @@ def redundant_residuals(anchor_positions_m: np.ndarray, ranges_m: np.ndarray, *,
         if not np.isfinite(sigma) or sigma <= 0:
             break
         screened = nlos_from_residuals(anchors, np.where(used, r, np.nan), tag_height_m=h,
-                                       range_sigma_m=max(sigma, MIN_SIGMA_M))
+                                       range_sigma_m=max(sigma, MIN_SIGMA_M), tag_height_sigma_m=s)
         mask = used & ~screened
         keep = mask.sum(axis=1) >= int(min_ranges)
         if not keep.any():
             break
-        z = _fit_residuals(anchors, np.where(mask, r, np.nan)[keep], h[keep])
+        z = _fit_residuals(anchors, np.where(mask, r, np.nan)[keep], h[keep], None if s is None else s[keep])
         previous, sigma = sigma, robust_sigma(z)
         if abs(sigma - previous) < 0.05 * previous:
             break
     return z
 
 
-def _fit_residuals(anchors: np.ndarray, r: np.ndarray, height: np.ndarray) -> np.ndarray:
+def _fit_residuals(anchors: np.ndarray, r: np.ndarray, height: np.ndarray, spread=None) -> np.ndarray:
     from app.estimation.contract import SolveStatus
     from app.estimation.trilateration import solve_ranges
 
-    sol = solve_ranges(anchors, r, tag_height_m=height, dimension="2d")
+    sol = solve_ranges(anchors, r, tag_height_m=height, dimension="2d" if spread is None else "auto",
+                       tag_height_sigma_m=spread)
     ok = sol.status == SolveStatus.OK
-    z = normalised_residuals(anchors, r[ok], sol.position_m[ok], np.isfinite(r[ok]))
+    z = normalised_residuals(anchors, r[ok], sol.position_m[ok], np.isfinite(r[ok]), sol.dimension[ok] == 3)
     return z[np.isfinite(z)]
 
 
@@ -204,7 +229,8 @@ class RangingNoise:
         self._prior = (max(robust_sigma(z), MIN_SIGMA_M), int(z.size)) if z.size >= self.min_residuals else None
 
     def feed(self, anchor_positions_m: np.ndarray, ranges_m: np.ndarray, *, tag_height_m: np.ndarray,
-             exclude: np.ndarray | None = None) -> list[tuple[int, int, float | None]]:
+             exclude: np.ndarray | None = None,
+             tag_height_sigma_m: np.ndarray | None = None) -> list[tuple[int, int, float | None]]:
         """Take a batch of reports (in report order) and say which sigma locates which rows:
         ``[(start, stop, sigma_m or None), ...]`` covering the batch (the estimate's
         ``upper_m``).
@@ -218,6 +244,9 @@ class RangingNoise:
         r = np.asarray(ranges_m, dtype=float)
         n = r.shape[0]
         h = np.broadcast_to(np.asarray(tag_height_m, dtype=float), (n,))
+        # A height's sigma (0 where known) travels with its report into the block's fits.
+        hs = np.zeros(n) if tag_height_sigma_m is None else np.broadcast_to(
+            np.asarray(tag_height_sigma_m, dtype=float), (n,))
         ex = np.zeros(r.shape, dtype=bool) if exclude is None else np.asarray(exclude, dtype=bool)
         segments = []
         start = 0
@@ -225,11 +254,13 @@ class RangingNoise:
             size = self.block_sizes[min(self._blocks, len(self.block_sizes) - 1)]
             stop = min(n, start + size - self._n_pending)
             segments.append((start, stop, self.estimate().upper_m))
-            self._pending.append((r[start:stop], h[start:stop], ex[start:stop]))
+            self._pending.append((r[start:stop], h[start:stop], ex[start:stop], hs[start:stop]))
             self._n_pending += stop - start
             if self._n_pending >= size:
                 block = [np.concatenate(parts) for parts in zip(*self._pending)]
-                self.add(redundant_residuals(anchor_positions_m, block[0], tag_height_m=block[1], exclude=block[2]))
+                spread = block[3] if (block[3] > 0).any() else None
+                self.add(redundant_residuals(anchor_positions_m, block[0], tag_height_m=block[1], exclude=block[2],
+                                             tag_height_sigma_m=spread))
                 self._pending, self._n_pending = [], 0
                 self._blocks += 1
             start = stop

@@ -39,6 +39,7 @@ __all__ = [
     "llse",
     "solve_ranges",
     "crlb_rmse_2d",
+    "crlb_rmse_unknown_height",
     "variance_factor",
     "vertical_sigma_m",
     "weighted_centroid",
@@ -940,9 +941,17 @@ def _by_height(anchors, ranges, used, w, d, height, height_sigma, solved, three_
                loss, scale, sigma, max_iterations, tol, posterior):
     """"auto" with a height prior: 3D where it observes z better than the prior (see
     ``solve_ranges``); returns the updated solution arrays and dimensions."""
+    from app.estimation.mirror import MAX_SPREAD_RATIO
+
     position, cov, status, gdop, rms, n_iter, factor = (a.copy() for a in solved)
     ok = (status == SolveStatus.OK) & (n_ranges >= 4) & (height_sigma > 0)
     rows = np.flatnonzero(ok)
+    if not rows.size:
+        return solved, three_d
+    # Anchors nearly on one line in plan leave a 3D fix free to turn about that line (the
+    # mirror of app.estimation.mirror, made continuous); the height prior alone would have
+    # to hold it. They stay 2D, where the mirror check sees both branches.
+    rows = rows[_spread_ratio(anchors[:, :2], used[rows]) >= MAX_SPREAD_RATIO]
     if not rows.size:
         return solved, three_d
     predicted = vertical_sigma_m(anchors, position[rows], used[rows], weights=w[rows], range_sigma_m=sigma)
@@ -1149,6 +1158,63 @@ def crlb_rmse_2d(
         tr = np.where(det > 1e-12 * (F[:, 0, 0] + F[:, 1, 1]) ** 2,
                       (F[:, 0, 0] + F[:, 1, 1]) / det, np.inf)
     return sigma * np.sqrt(tr)
+
+
+def crlb_rmse_unknown_height(
+    anchor_positions_m: np.ndarray,
+    position_m: np.ndarray,
+    *,
+    range_sigma_m: float,
+    height_sigma_m: float | np.ndarray | None = None,
+    mask: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Lower bounds on the horizontal and vertical RMSE of a fix whose height is not known.
+
+    The 3D Fisher information ``U^T U / sigma^2`` (U the (n_used, 3) unit vectors anchor ->
+    tag at the true position) with, given ``height_sigma_m``, a Gaussian prior on z of that
+    sigma added to its zz entry (the Bayesian bound, Van Trees, "Detection, Estimation and
+    Modulation Theory" I, 1968, eq. 2.264); its inverse's xy trace and zz entry. With
+    ``height_sigma_m`` = 0 the horizontal bound is :func:`crlb_rmse_2d`'s.
+
+    Parameters
+    ----------
+    anchor_positions_m : (m, 3) float
+    position_m : (n, 3) float, the true tag positions.
+    range_sigma_m : float > 0
+    height_sigma_m : float, (n,) float >= 0 or None (no prior: z free)
+    mask : (n, m) bool or None (all anchors).
+
+    Returns
+    -------
+    (horizontal_rmse_m, vertical_rmse_m) : (n,) float each, inf where unobservable.
+    """
+    anchors = _as_anchors(anchor_positions_m)
+    sigma = _check_positive(range_sigma_m, "range_sigma_m")
+    pos = np.atleast_2d(np.asarray(position_m, dtype=float))
+    if pos.ndim != 2 or pos.shape[1] != 3:
+        raise ValueError(f"Expected position_m of shape (n, 3), got {pos.shape}")
+    n, m = pos.shape[0], anchors.shape[0]
+    mask = np.ones((n, m), dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+    if mask.shape != (n, m):
+        raise ValueError(f"Expected mask of shape ({n}, {m}), got {mask.shape}")
+    hs = None if height_sigma_m is None else _as_per_report(height_sigma_m, n, "height_sigma_m")
+    diff = pos[:, None, :] - anchors[None]
+    dist = np.maximum(np.linalg.norm(diff, axis=2), _MIN_DISTANCE_M)
+    U = diff / dist[..., None]
+    F = np.einsum("nm,nmi,nmj->nij", mask.astype(float), U, U)
+    known = np.zeros(n, dtype=bool) if hs is None else hs == 0
+    if hs is not None:
+        F[:, 2, 2] += np.where(known, 0.0, (sigma / np.where(known, 1.0, hs)) ** 2)
+    S = (F[:, 0, 0], F[:, 0, 1], F[:, 0, 2], F[:, 1, 1], F[:, 1, 2], F[:, 2, 2])
+    (ixx, _, _, iyy, _, izz), _ = _inv_sym3(S)
+    good = _cond3(S) < _MAX_CONDITION
+    with np.errstate(invalid="ignore"):
+        h = np.where(good, sigma * np.sqrt(np.maximum(ixx + iyy, 0.0)), np.inf)
+        v = np.where(good, sigma * np.sqrt(np.maximum(izz, 0.0)), np.inf)
+    if known.any():
+        h[known] = crlb_rmse_2d(anchors, pos[known], range_sigma_m=sigma, mask=mask[known])
+        v[known] = 0.0
+    return h, v
 
 
 def weighted_centroid(

@@ -66,7 +66,7 @@ class EngineSettings:
     default_tag_height_m: float = 1.0
     # 1-sigma of the default height (tags that give none) and of a given one (CONTRACT §3's
     # height_m, the deployment's tag height); see ``_heights``.
-    default_tag_height_sigma_m: float = 0.5
+    default_tag_height_sigma_m: float = 0.3
     tag_height_sigma_m: float = 0.0
     range_sigma_m: float = 0.05
     # Each floor's ranging sigma estimated from its own redundant fixes
@@ -529,7 +529,8 @@ class MethodEngine:
             if use_windows:
                 p_window, r_f = self._windows(svm, model, floor, [batch[j] for j in local.tolist()], r_f)
             rx_f, fp_f, raw_f = rx_dbm[local][:, cols], fp_dbm[local][:, cols], ranges[local][:, cols]
-            for start, stop, sigma in self._range_sigma(model, floor, r_f, rx_f, fp_f, heights[local]):
+            for start, stop, sigma in self._range_sigma(model, floor, r_f, rx_f, fp_f, heights[local],
+                                                        height_sigmas[local]):
                 seg = slice(start, stop)
                 inputs = RangeBatch(r_f[seg], rx_f[seg], fp_f[seg], heights[local][seg], p_window[seg], sigma,
                                     height_sigmas[local][seg])
@@ -541,7 +542,8 @@ class MethodEngine:
                 self._online(model, floor, index[local], raw_f, heights[local], rows)
         self._track_heights(batch, index, height_sigmas, given, rows)
 
-    def _range_sigma(self, model: SiteModel, floor: FloorModel, ranges_m, rx_dbm, fp_dbm, heights) -> list:
+    def _range_sigma(self, model: SiteModel, floor: FloorModel, ranges_m, rx_dbm, fp_dbm, heights,
+                     height_sigmas=None) -> list:
         """Segments ``(start, stop, sigma_m)`` of the floor's rows: the ranging sigma
         estimated from the residuals of the floor's earlier redundant fixes, in blocks
         counted in reports (:meth:`~app.estimation.ranging_noise.RangingNoise.feed`);
@@ -562,7 +564,8 @@ class MethodEngine:
             noise.prior_of = trained
         model.ranging_noise[floor.id] = noise  # what GET .../models shows
         power_nlos, _ = nlos_from_power(rx_dbm, fp_dbm, threshold_db=self.settings.nlos_power_threshold_db)
-        segments = noise.feed(floor.anchor_positions_m, ranges_m, tag_height_m=heights, exclude=power_nlos)
+        segments = noise.feed(floor.anchor_positions_m, ranges_m, tag_height_m=heights, exclude=power_nlos,
+                              tag_height_sigma_m=height_sigmas)
         # No estimate yet (a floor's first reports): the configured LOCUS_RANGE_SIGMA_M. The
         # noisiest common hardware's sigma (UNKNOWN_SIGMA_M) would claim honest accuracies for
         # those few reports, but the tracker, tuned with the configured sigma, then lags a

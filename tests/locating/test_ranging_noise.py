@@ -16,7 +16,8 @@ from app.simulation import scenarios
 
 def run(doc, lines, method, *, estimate=True, batch=64):
     # The simulated tags stand exactly at the default height: a known height, as lss assumes
-    # (with the default's 0.5 m sigma uwb would solve z too, ~2 % worse here; issue 10 (4)).
+    # (with the default's 0.3 m sigma uwb also solves z where the ranges see it better, 1.7 %
+    # worse here at 10 cm noise, where no height is wrong; issue 10 (4)).
     settings = Settings(database_url="sqlite://", range_sigma_estimate=estimate, default_tag_height_sigma_m=0.0)
     _doc, model = build_site(doc, [], settings=settings, method=method)
     engine = Engine(lambda site_id: model, EngineSettings.from_settings(settings, method=method))

@@ -12,7 +12,10 @@ through ``app.evaluation.runner.evaluate`` — the validation and engine the ser
 - seed 003 Tables I and II: LLSE, FPE and WCE in the 100 x 100 m area, LOS and NLOS, plus ``auto``;
 - real data: UJIIndoorLoc validation, Kolakowski 2018 epochs, the libRSF labyrinth run;
 - issue 10's cases (``--only issue10``): a wild range among four good ones, 10-20 cm LOS
-  noise without diagnostics, anchors nearly on one line in plan.
+  noise without diagnostics, anchors nearly on one line in plan;
+- issue 10's height cases (``--only height``): a tag flying at 0.1-2 m that gives no height,
+  under anchors all at one height or half low and half high, with and without a reported
+  ``height_m``, and a flight whose every third report reaches only 3 anchors.
 
 Prints one JSON object (``--json``) or Markdown tables (``--markdown``, what the README shows).
 
@@ -310,6 +313,91 @@ def issue10(quick: bool) -> dict:
     return out
 
 
+def _height_row(r, lines) -> dict:
+    """``_row`` plus z: RMSE against the truth and the share within the fix's ``z_sigma_m``."""
+    zt = np.array([t.get("z_m", np.nan) for t in r.truths], float)
+    zf = np.array([np.nan if f is None or f.z_m is None else f.z_m for f in r.fixes], float)
+    zs = np.array([np.nan if f is None else f.quality.get("z_sigma_m", np.nan) for f in r.fixes], float)
+    ez = zf - zt
+    seen = np.isfinite(ez)
+    out = {**_row(r.summary), "z_rmse_m": round(float(np.sqrt(np.mean(ez[seen] ** 2))), 4) if seen.any() else None}
+    has = seen & np.isfinite(zs) & (zs > 0)
+    out["z_in_sigma"] = round(float(np.mean(np.abs(ez[has]) <= zs[has])), 4) if has.any() else None
+    return out
+
+
+def height(quick: bool) -> dict:
+    """Issue 10 item 4: the tag's height. A tag at random points of the open hall at heights
+    drawn from 0.1-2.0 m, giving no height (the deployment's default, 1.0 m, is all a 2D solve
+    has), DW1000 LOS noise (3.5 cm): anchors all at 2.8 m, or half at 0.5 and half at 2.8 m;
+    the first again with each report's true height as ``height_m``. Then a 60 s flight at
+    5 Hz (height 0.3-1.7 m) whose every third report reaches only its 3 nearest anchors,
+    located one report at a time as the server does. CRLBs at the true points: the height
+    known (``crlb_rmse_2d``) and unknown (``crlb_rmse_unknown_height``, no prior)."""
+    from app.estimation.trilateration import crlb_rmse_2d
+
+    try:
+        from app.estimation.trilateration import crlb_rmse_unknown_height
+    except ImportError:  # the tree before issue 10 item 4
+        crlb_rmse_unknown_height = None
+    n_points = 150 if quick else 300
+    sigma = 0.035
+    out: dict = {}
+    for name, z in (("one_height", 2.8), ("half_low_half_high", (0.5, 2.8))):
+        doc = scenarios.height_hall(anchor_z_m=z)
+        lines = scenarios.flying_lines(doc, rng=np.random.default_rng(61), n_points=n_points)
+        anchors = np.array([[a["x_m"], a["y_m"], a["z_m"]] for a in doc["anchors"]])
+        truth = np.array([[l["truth"]["x_m"], l["truth"]["y_m"], l["truth"]["z_m"]] for l in lines])
+        row = {"crlb_known_height_m": round(float(np.sqrt(np.mean(crlb_rmse_2d(anchors, truth, range_sigma_m=sigma) ** 2))), 4)}
+        if crlb_rmse_unknown_height is not None:
+            h, v = crlb_rmse_unknown_height(anchors, truth, range_sigma_m=sigma)
+            row["crlb_unknown_height_m"] = round(float(np.sqrt(np.mean(h**2))), 4)
+            row["crlb_z_m"] = round(float(np.sqrt(np.mean(v**2))), 4)
+        for m in ("uwb", "auto", "lss", "llse"):
+            row[m] = _height_row(evaluate(doc, [], lines, method=m, settings=_settings()), lines)
+        if name == "one_height":
+            given = [{**l, "height_m": l["truth"]["z_m"]} for l in lines]
+            for m in ("uwb", "lss"):
+                row[f"{m}_height_m_given"] = _height_row(evaluate(doc, [], given, method=m, settings=_settings()), given)
+        out[name] = row
+    doc = scenarios.height_hall(anchor_z_m=2.8)
+    lines = scenarios.flight_lines(doc, rng=np.random.default_rng(71), duration_s=30.0 if quick else 60.0)
+    short = np.array([len(l["ranges"]) <= 3 for l in lines])
+    flight = {}
+    for m in ("uwb", "auto", "lss", "llse"):
+        r = evaluate(doc, [], lines, method=m, settings=_settings(), batch_size=1)
+        e = r.errors_m
+        flight[m] = {**_height_row(r, lines), "short_mde_m": round(float(np.nanmean(e[short])), 4),
+                     "full_mde_m": round(float(np.nanmean(e[~short])), 4)}
+    out["flight"] = flight
+    return out
+
+
+def markdown_height(part: dict) -> str:
+    """Issue 10 item 4's cases as the README's tables (Locus now; the README's "before"
+    columns are this function's output on the tree before item 4)."""
+    def cells(v):
+        return (f"{v['n_fixed']}/{v['n']} | {v['mde_m']} | {v['rmse_m']} | {v['p95_m']} | {v['accuracy_coverage']} | "
+                f"{v['z_rmse_m']} | {v.get('z_in_sigma') if v.get('z_in_sigma') is not None else '-'}")
+
+    lines = ["### Issue 10 (4): a tag at 0.1-2.0 m that gives no height (default 1.0 m), 8 anchors, 3.5 cm noise", "",
+             "| anchors | method | fixed | mean (m) | RMSE (m) | p95 (m) | in accuracy_m | z RMSE (m) | z in z_sigma_m |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name in ("one_height", "half_low_half_high"):
+        row = part[name]
+        for m in ("uwb", "auto", "lss", "llse", "uwb_height_m_given", "lss_height_m_given"):
+            if m in row:
+                lines.append(f"| {name} | {m} | {cells(row[m])} |")
+        lines.append(f"| {name} | CRLB, height known / unknown | | | {row['crlb_known_height_m']} / "
+                     f"{row.get('crlb_unknown_height_m', '-')} | | | {row.get('crlb_z_m', '-')} | |")
+    lines += ["", "### Issue 10 (4): a 60 s flight, every third report reaching only 3 anchors, one report at a time", "",
+              "| method | fixed | mean (m) | RMSE (m) | p95 (m) | in accuracy_m | z RMSE (m) | z in z_sigma_m | mean, 3-anchor reports | mean, 8-anchor reports |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for m, v in part["flight"].items():
+        lines.append(f"| {m} | {cells(v)} | {v['short_mde_m']} | {v['full_mde_m']} |")
+    return "\n".join(lines)
+
+
 def markdown_issue10(part: dict) -> str:
     """Issue 10's cases as the README's tables (Locus now; the "before" columns there are
     this function's output on the tree before issue 10)."""
@@ -386,19 +474,22 @@ def main() -> None:
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--markdown", action="store_true")
     parser.add_argument("--quick", action="store_true", help="fewer densities and test points")
-    parser.add_argument("--only", choices=["crlb", "seed000", "seed001", "seed003", "real", "issue10"], action="append")
+    parser.add_argument("--only", choices=["crlb", "seed000", "seed001", "seed003", "real", "issue10", "height"],
+                        action="append")
     parser.add_argument("--rp-classifiers", action="store_true",
                         help=f"also run {', '.join(RP_CLASSIFIER_METHODS)} on UJIIndoorLoc (slow)")
     args = parser.parse_args()
     started = time.monotonic()
     parts = {"crlb": crlb, "seed000": seed000, "seed001": seed001, "seed003": seed003,
-             "real": lambda quick: real(quick, args.rp_classifiers), "issue10": issue10}
+             "real": lambda quick: real(quick, args.rp_classifiers), "issue10": issue10, "height": height}
     result = {name: fn(args.quick) for name, fn in parts.items() if not args.only or name in args.only}
     result["seconds"] = round(time.monotonic() - started, 1)
     if args.markdown and args.only == ["issue10"]:
         print(markdown_issue10(result["issue10"]))
+    elif args.markdown and args.only == ["height"]:
+        print(markdown_height(result["height"]))
     elif args.markdown and not args.only:
-        print(markdown(result) + "\n\n" + markdown_issue10(result["issue10"]))
+        print(markdown(result) + "\n\n" + markdown_issue10(result["issue10"]) + "\n\n" + markdown_height(result["height"]))
     else:
         print(json.dumps(result, indent=None if args.json else 2))
 

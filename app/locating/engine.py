@@ -850,9 +850,8 @@ class MethodEngine:
         if range_items:
             anchors[is_range] = [model.floors[w[0]].anchor_positions_m[w[1]] for _, _, w in range_items]
             distances[is_range] = [r.distance_m for _, r, _ in range_items]
-            heights[is_range] = [reports[i].height_m if reports[i].height_m is not None else
-                                 model.tag_heights_m.get(reports[i].tag_id, self.settings.default_tag_height_m)
-                                 for i, _, _ in range_items]
+            # The report's, the tag's, its tracked 3D height or the default (as fixes take them).
+            heights[is_range] = self._heights(model, [reports[i] for i, _, _ in range_items], sigmas=True)[0]
         tracker = self._trackers.get(model.site_id)
         if tracker is None:
             tracker = self._trackers[model.site_id] = PositionTracker(self.settings.tracker)

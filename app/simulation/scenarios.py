@@ -46,6 +46,7 @@ __all__ = [
     "walk_lines",
     "height_hall",
     "flying_lines",
+    "flight_lines",
     "sample_in_polygon",
     "write_scenario",
     "write_jsonl",
@@ -317,6 +318,41 @@ def flying_lines(deployment: dict, *, rng: np.random.Generator, n_points: int = 
                           "timestamp": _r(t0_s + i * dt_s, 3), "gateway_id": "sim-gw", "seq": i, "ranges": ranges,
                           "truth": {"x_m": _r(xy[i, 0], 4), "y_m": _r(xy[i, 1], 4), "z_m": _r(z[i], 3),
                                     "floor": floor, "zone": site.zone_of(floor, xy[i])[0]}})
+    return lines
+
+
+def flight_lines(deployment: dict, *, rng: np.random.Generator, duration_s: float = 60.0, rate_hz: float = 5.0,
+                 short_every: int = 3, short_ranges: int = 3, channel: UwbChannel | None = None,
+                 tag_id: str = "drone", t0_s: float = DEFAULT_T0_S) -> list[dict]:
+    """``uwb`` replay lines of one tag flying an ellipse over the floor (centre of the floor
+    plan, semi-axes a third of its sides, 0.1 m/s^2-smooth) while its height swings between
+    0.3 and 1.7 m (period 40 s); every ``short_every``-th report keeps only its
+    ``short_ranges`` nearest anchors (the others blocked), too few to see z. No
+    ``height_m`` in the reports; the truth carries ``z_m``."""
+    channel = channel or UwbChannel()
+    site = _Site(deployment)
+    floor = site.floors[0] if site.floors else "f0"
+    plan = next(f for f in deployment["floors"] if f["id"] == floor).get("floorplan") or {}
+    w, h = float(plan.get("width_m", 10.0)), float(plan.get("height_m", 10.0))
+    t = np.arange(0.0, float(duration_s), 1.0 / float(rate_hz))
+    omega = 2 * np.pi / 30.0
+    pos = np.column_stack([w / 2 + w / 3 * np.cos(omega * t), h / 2 + h / 3 * np.sin(omega * t),
+                           1.0 + 0.7 * np.sin(2 * np.pi * t / 40.0)])
+    anchors = site.anchors_on(floor, role="primary")
+    xyz = _anchor_xyz(anchors)
+    segs, _ = site.walls[floor]
+    obs = channel.simulate(pos, xyz, segs, rng=rng)
+    lines = []
+    for i in range(t.size):
+        keep = np.arange(len(anchors))
+        if short_every and i % int(short_every) == int(short_every) - 1:
+            keep = np.argsort(np.linalg.norm(xyz[:, :2] - pos[i, :2], axis=1))[: int(short_ranges)]
+        ranges = [{"anchor_id": anchors[j]["id"], "distance_m": _r(obs.ranges_m[i, j], 4)}
+                  for j in sorted(keep.tolist()) if np.isfinite(obs.ranges_m[i, j])]
+        if ranges:
+            lines.append({"kind": "uwb", "tag_id": tag_id, "site_id": site.site_id, "timestamp": _r(t0_s + t[i], 3),
+                          "ranges": ranges, "truth": {"x_m": _r(pos[i, 0], 4), "y_m": _r(pos[i, 1], 4),
+                                                      "z_m": _r(pos[i, 2], 3), "floor": floor}})
     return lines
 
 

@@ -66,10 +66,10 @@ def lobby():
     return doc, train, test
 
 
-def _with(classifier: str):
+def _with(classifier: str, **settings):
     from app.config import Settings
 
-    return Settings(database_url="sqlite://", nlos_classifier=classifier)
+    return Settings(database_url="sqlite://", nlos_classifier=classifier, **settings)
 
 
 def test_window_svm_filtered_lss_beats_lss_in_the_lobby(lobby):
@@ -141,11 +141,15 @@ def _as_single_ranges(line: dict, *, dt_s: float) -> list[dict]:
 
 def test_window_svm_assembles_windows_from_a_tags_successive_ranges(lobby):
     doc, train, test = lobby
-    settings = _with("window_svm")
+    # Heights known (the simulated tags stand at the default): with a height prior a fix's
+    # 2D/3D choice and MAP weight depend on the floor's ranging sigma, which the rounds'
+    # history estimates and one whole report does not (issue 10 (4)).
+    known = {"default_tag_height_sigma_m": 0.0}
+    settings = _with("window_svm", **known)
     lines = [line for line in test if line["kind"] == "uwb"
              and len({len(r["samples_m"]) for r in line["ranges"]}) == 1][:12]
     whole = evaluate(doc, train, lines, method="filtered_lss", settings=settings).fixes
-    rule = evaluate(doc, train, lines, method="filtered_lss", settings=_with("rule")).fixes
+    rule = evaluate(doc, train, lines, method="filtered_lss", settings=_with("rule", **known)).fixes
     assert any(w.nlos_anchors != r.nlos_anchors for w, r in zip(whole, rule))  # the SVM decides
     for line, expected in zip(lines, whole):
         fast = evaluate(doc, train, _as_single_ranges(line, dt_s=0.05), method="filtered_lss",
@@ -156,5 +160,5 @@ def test_window_svm_assembles_windows_from_a_tags_successive_ranges(lobby):
         slow = evaluate(doc, train, _as_single_ranges(line, dt_s=0.5), method="filtered_lss",
                         settings=settings).fixes[-1]
         last = _as_single_ranges(line, dt_s=0.5)[-1]
-        alone = evaluate(doc, train, [last], method="filtered_lss", settings=_with("rule")).fixes[-1]
+        alone = evaluate(doc, train, [last], method="filtered_lss", settings=_with("rule", **known)).fixes[-1]
         assert (slow.x_m, slow.y_m) == pytest.approx((alone.x_m, alone.y_m), abs=1e-9)

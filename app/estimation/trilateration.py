@@ -15,6 +15,11 @@ METHODS.md "Physical limit": the CRLB / GDOP of a 2D fix.
 Ghilani, "Adjustment Computations" (6th ed., Wiley 2017): the a-posteriori reference
 variance ``S0^2 = v^T W v / (n - u)`` and error ellipses from it through the F
 distribution (the "Error Ellipse" chapter); see ``variance_factor``.
+Tag height (issue 10 item 4): a Gaussian prior on z as one more observation (MAP; Van Trees,
+"Detection, Estimation and Modulation Theory" I, 1968, the Bayesian bound of eq. 2.264 in
+``crlb_rmse_unknown_height``), the xy marginal of a 3D fix as the fixed-height covariance
+plus ``v v^T var(z)`` (the Schur complement, ``solve_ranges``), and a fixed height's error
+propagated to second order (``_height_error_covariance``).
 """
 
 from __future__ import annotations
@@ -70,8 +75,10 @@ class RangeSolution:
         DEGENERATE_GEOMETRY; NOT_CONVERGED rows keep the last iterate.
     covariance_m2 : (n, 3, 3) float
         Position covariance ``variance_factor * sigma^2 (J^T W J)^-1`` (sigma the assumed
-        unit-weight ``range_sigma_m``); the z row and column are 0 when z was fixed (2D
-        solve). NaN where the status is not OK or NOT_CONVERGED.
+        unit-weight ``range_sigma_m``; J^T W J with the height prior's weight on zz for a
+        MAP 3D fix); the z row and column are 0 when z was fixed (2D solve), and a 2D fix at
+        a height with ``tag_height_sigma_m`` > 0 adds that height's error to the xy block
+        (``_height_error_covariance``). NaN where the status is not OK or NOT_CONVERGED.
     status : (n,) int8
         ``SolveStatus`` values.
     residual_rms_m : (n,) float

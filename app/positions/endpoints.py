@@ -38,7 +38,8 @@ class Position(BaseModel):
     timestamp: float
     computed_at: float
     quality: dict | None = Field(default=None, description="With quality=true: covariance_m2, gdop, residual_rms_m, "
-                                                           "tracking flags.")
+                                                           "z_sigma_m (1-sigma of z_m where it was solved "
+                                                           "or its height uncertain), tracking flags.")
 
 
 class PositionsPage(BaseModel):

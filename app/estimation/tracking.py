@@ -49,12 +49,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Sequence
 
+import math
+
 import numpy as np
 from scipy.stats import chi2
 
 from app.estimation.trilateration import SolveStatus, solve_ranges
 
-__all__ = ["TrackerSettings", "TrackUpdate", "PositionTracker", "HEIGHT_WALK_M2_PER_S", "height_filter"]
+__all__ = ["TrackerSettings", "TrackUpdate", "PositionTracker", "HEIGHT_WALK_M2_PER_S", "height_filter",
+           "height_step"]
 
 # Slot states.
 _FREE, _PENDING, _TRACKING = 0, 1, 2
@@ -238,6 +241,19 @@ def height_filter(
     z = np.where(first, zo, z + K * np.where(seen, zo - z, 0.0))
     P = np.where(first, R, (1.0 - K) * P)
     return z, P
+
+
+def height_step(z_m: float, var_m2: float, dt_s: float, z_obs_m: float | None = None,
+                obs_var_m2: float | None = None, *, q_m2_per_s: float = HEIGHT_WALK_M2_PER_S) -> tuple[float, float]:
+    """:func:`height_filter` for one tag in plain floats (the engine's per-report path, where
+    a numpy call per report would cost more than the filter)."""
+    P = var_m2 + q_m2_per_s * max(dt_s, 0.0)
+    if z_obs_m is None or obs_var_m2 is None or not (math.isfinite(z_obs_m) and math.isfinite(obs_var_m2)):
+        return z_m, P
+    if not math.isfinite(P):
+        return z_obs_m, obs_var_m2
+    K = P / (P + obs_var_m2)
+    return z_m + K * (z_obs_m - z_m), (1.0 - K) * P
 
 
 def _as_ids(track_ids) -> list[str]:

@@ -935,13 +935,14 @@ def vertical_sigma_m(
     dist = np.maximum(np.linalg.norm(diff, axis=2), _MIN_DISTANCE_M)
     u = diff / dist[..., None]
     wu = w[..., None] * u
-    H = np.einsum("nmi,nmj->nij", wu, u)
-    S = (H[:, 0, 0], H[:, 0, 1], H[:, 0, 2], H[:, 1, 1], H[:, 1, 2], H[:, 2, 2])
-    (_, _, _, _, _, izz), _ = _inv_sym3(S)
-    cond = _cond3(S)
-    with np.errstate(invalid="ignore"):
+    S = tuple(np.einsum("nm,nm->n", wu[..., i], u[..., j]) for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))
+    (_, _, _, _, _, izz), det = _inv_sym3(S)
+    # det / (trace/3)^3 = the eigenvalues' product over their mean cubed: small when singular.
+    scale = ((S[0] + S[3] + S[5]) / 3.0) ** 3
+    with np.errstate(invalid="ignore", divide="ignore"):
         out = sigma * np.sqrt(np.maximum(izz, 0.0))
-    return np.where(np.isfinite(out) & (cond < _MAX_CONDITION), out, np.inf)
+        regular = det > scale / _MAX_CONDITION
+    return np.where(np.isfinite(out) & regular, out, np.inf)
 
 
 def _by_height(anchors, ranges, used, w, d, height, height_sigma, solved, three_d, n_ranges,

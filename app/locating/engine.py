@@ -45,7 +45,7 @@ from app.estimation.los_classifiers import DiagnosticsClassifier, NlosBiasModel,
 from app.estimation.methods import ESTIMATORS, METHODS, NLOS_CLASSIFIERS, build
 from app.estimation.nlos import DEFAULT_POWER_THRESHOLD_DB, nlos_from_power
 from app.estimation.ranging_noise import RangingNoise
-from app.estimation.tracking import PositionTracker, TrackerSettings, height_filter
+from app.estimation.tracking import PositionTracker, TrackerSettings, height_step
 from app.locating.reports import Fix, Report, UwbReport, WifiScanReport, ZoneEvent
 from app.locating.site_model import FloorModel, SiteModel
 
@@ -626,38 +626,38 @@ class MethodEngine:
             return heights
         spread = np.where(given, self.settings.tag_height_sigma_m, self.settings.default_tag_height_sigma_m)
         default_var = self.settings.default_tag_height_sigma_m ** 2
+        tags = self._tags
         for k in np.flatnonzero(~given).tolist():
-            state = self._tags.get(batch[k].tag_id)
+            state = tags.get(batch[k].tag_id)
             if state is None or state.height is None:
                 continue
             z, var, t = state.height
-            z, var = height_filter(np.array([z]), np.array([var]), np.array([batch[k].timestamp_s - t]))
-            if var[0] < default_var:
-                heights[k], spread[k] = z[0], np.sqrt(var[0])
+            z, var = height_step(z, var, batch[k].timestamp_s - t)
+            if var < default_var:
+                heights[k], spread[k] = z, var**0.5
         return heights, spread, given
 
     def _track_heights(self, batch: list, index: np.ndarray, height_sigmas: np.ndarray, given: np.ndarray,
                        rows: _Rows) -> None:
         """The heights of tags that give none, from their 3D fixes (those whose z sigma beats
-        the prior's): one scalar Kalman step per fix (``tracking.height_filter``)."""
+        the prior's): one scalar Kalman step per fix (``tracking.height_step``)."""
         z_sigma = rows.quality.get("z_sigma_m")
         if z_sigma is None:
             return
         zs = z_sigma[index].astype(float)
         seen = np.flatnonzero(~given & rows.ok[index] & np.isfinite(zs) & (zs < height_sigmas))
-        for k in seen.tolist():
+        z_fix = rows.z[index[seen]].tolist()
+        for k, z_obs, s in zip(seen.tolist(), z_fix, zs[seen].tolist()):
             report = batch[k]
             state = self._state(report.tag_id, report.timestamp_s)
-            i = int(index[k])
             if state.height is None:
-                state.height = (float(rows.z[i]), float(zs[k]) ** 2, report.timestamp_s)
+                state.height = (z_obs, s * s, report.timestamp_s)
                 continue
             z, var, t = state.height
             if report.timestamp_s < t:
                 continue
-            z, var = height_filter(np.array([z]), np.array([var]), np.array([report.timestamp_s - t]),
-                                   np.array([rows.z[i]]), np.array([float(zs[k]) ** 2]))
-            state.height = (float(z[0]), float(var[0]), report.timestamp_s)
+            z, var = height_step(z, var, report.timestamp_s - t, z_obs, s * s)
+            state.height = (z, var, report.timestamp_s)
 
     def _chain(self, model: SiteModel, floor_id: str, inputs: RangeBatch, *, raw_ranges: np.ndarray) -> Estimate:
         """The method's ranging estimators in turn, each on the rows the previous could not fix.

@@ -144,3 +144,13 @@ def test_height_filter_predicts_updates_and_starts():
                          np.array([2.0, 0.7]), np.array([0.04, 0.01]))
     assert z[0] == pytest.approx(1.5) and P[0] == pytest.approx(0.02)
     assert z[1] == 0.7 and P[1] == 0.01
+
+
+def test_the_scalar_height_step_is_the_batched_filter():
+    from app.estimation.tracking import height_step
+
+    cases = [(1.0, 0.04, 0.5, 2.0, 0.04), (0.0, np.inf, 0.0, 0.7, 0.01), (1.2, 0.09, 3.0, None, None)]
+    for z, var, dt, zo, ro in cases:
+        batched = height_filter(np.array([z]), np.array([var]), np.array([dt]),
+                                None if zo is None else np.array([zo]), None if ro is None else np.array([ro]))
+        assert height_step(z, var, dt, zo, ro) == pytest.approx((batched[0][0], batched[1][0]))

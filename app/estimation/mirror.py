@@ -82,7 +82,8 @@ def _principal_line(anchors_xy: np.ndarray, used: np.ndarray):
 
 
 def check_mirror(anchor_positions_m: np.ndarray, ranges_m: np.ndarray, weights: np.ndarray, solution, *,
-                 tag_height_m: np.ndarray, range_sigma_m: float, loss: str = "linear") -> MirrorCheck:
+                 tag_height_m: np.ndarray, range_sigma_m: float, loss: str = "linear",
+                 tag_height_sigma_m: np.ndarray | None = None) -> MirrorCheck:
     """The mirror check of a batch of :func:`~app.estimation.trilateration.solve_ranges` fixes.
 
     ``ranges_m`` and ``weights`` (n, m) are what the fixes were solved with (zero weight:
@@ -109,6 +110,7 @@ def check_mirror(anchor_positions_m: np.ndarray, ranges_m: np.ndarray, weights: 
     w = weights[todo]
     alt = solve_ranges(anchor_positions_m, np.where(used[todo], ranges_m[todo], np.nan), weights=np.where(used[todo], w, 0),
                        tag_height_m=tag_height_m[todo], dimension="2d", range_sigma_m=range_sigma_m, loss=loss,
+                       tag_height_sigma_m=None if tag_height_sigma_m is None else tag_height_sigma_m[todo],
                        initial_position_m=start)
     h = tag_height_m[todo]
 
@@ -120,7 +122,15 @@ def check_mirror(anchor_positions_m: np.ndarray, ranges_m: np.ndarray, weights: 
     ss_fix, ss_alt = weighted_ss(p), weighted_ss(alt.position_m)
     d = alt.position_m[:, :2] - p[:, :2]
     sep = np.hypot(d[:, 0], d[:, 1])
-    acc = np.sqrt(np.maximum(sol.covariance_m2[todo, 0, 0] + sol.covariance_m2[todo, 1, 1], 0.0))
+    ranging_cov = sol.covariance_m2[todo, :2, :2]
+    if tag_height_sigma_m is not None:
+        # Distinct branches are told apart by the ranging noise: the error a wrong height
+        # adds moves both branches alike, and would otherwise hide an ambiguity near the line.
+        from app.estimation.trilateration import _height_error_covariance
+
+        ranging_cov = ranging_cov - _height_error_covariance(
+            anchor_positions_m, p, used[todo], np.where(used[todo], w, 0.0), np.asarray(tag_height_sigma_m)[todo])
+    acc = np.sqrt(np.maximum(ranging_cov[:, 0, 0] + ranging_cov[:, 1, 1], 0.0))
     distinct = (alt.status == SolveStatus.OK) & (sep > np.maximum(3.0 * acc, 0.05))
     swap = distinct & (ss_alt < ss_fix)
     delta = np.abs(ss_alt - ss_fix) / range_sigma_m**2

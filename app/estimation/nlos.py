@@ -119,7 +119,8 @@ def nlos_from_power(
 
 
 def _normalised_rms(sol: RangeSolution, range_sigma_m: float) -> np.ndarray:
-    """sqrt(SS / (n_ranges - 2)) / sigma; inf where the fit failed, 0 without redundancy."""
+    """sqrt(SS / (n_ranges - 2)) / sigma; inf where the fit failed, 0 without redundancy (a
+    3D fix with a height prior has n_ranges + 1 observations of 3 unknowns: n_ranges - 2 too)."""
     n_r = sol.n_ranges
     ss = sol.residual_rms_m**2 * n_r
     dof = n_r - 2
@@ -136,10 +137,13 @@ def nlos_from_residuals(
     range_sigma_m: float = 0.05,
     threshold_sigma: float = 3.0,
     min_ranges: int = 4,
+    tag_height_sigma_m: np.ndarray | None = None,
 ) -> np.ndarray:
     """NLOS ranges by residual consistency, for reports without channel diagnostics.
 
-    Fits all ranges of each report (2D, z = tag height); while the normalised residual RMS
+    Fits all ranges of each report (2D, z = tag height; with ``tag_height_sigma_m``, 3D
+    where the ranges observe z better than that, as ``solve_ranges`` decides, so a wrong
+    assumed height does not read as NLOS); while the normalised residual RMS
     ``sqrt(SS / (n - 2)) / range_sigma_m`` exceeds ``threshold_sigma`` and more than 3
     ranges remain, drops the range whose removal best restores consistency. All
     leave-one-out fits of a round (every inconsistent report x every remaining range) are
@@ -156,6 +160,7 @@ def nlos_from_residuals(
     threshold_sigma : float > 0
     min_ranges : int >= 4, reports with fewer ranges are not tested (no redundancy to
         tell which range is wrong).
+    tag_height_sigma_m : (n,) float >= 0 or None, the 1-sigma of ``tag_height_m``.
 
     Returns
     -------
@@ -169,19 +174,21 @@ def nlos_from_residuals(
         raise ValueError(f"Expected min_ranges >= 4, got {min_ranges}")
     n, m = ranges.shape
     height = np.broadcast_to(np.asarray(tag_height_m, dtype=float), (n,)).copy()
+    spread = None if tag_height_sigma_m is None else np.broadcast_to(
+        np.asarray(tag_height_sigma_m, dtype=float), (n,)).copy()
     current = np.isfinite(ranges)
     is_nlos = np.zeros((n, m), dtype=bool)
     rows = np.flatnonzero(current.sum(axis=1) >= int(min_ranges))
     if rows.size == 0:
         return is_nlos
 
-    def fit(rr: np.ndarray, mask: np.ndarray, h: np.ndarray, start=None) -> RangeSolution:
+    def fit(rr: np.ndarray, mask: np.ndarray, h: np.ndarray, start=None, s=None) -> RangeSolution:
         return solve_ranges(
-            anchors, np.where(mask, rr, np.nan), tag_height_m=h, dimension="2d",
-            range_sigma_m=sigma, initial_position_m=start,
+            anchors, np.where(mask, rr, np.nan), tag_height_m=h, dimension="2d" if s is None else "auto",
+            tag_height_sigma_m=s, range_sigma_m=sigma, initial_position_m=start,
         )
 
-    sol = fit(ranges[rows], current[rows], height[rows])
+    sol = fit(ranges[rows], current[rows], height[rows], s=None if spread is None else spread[rows])
     score = _normalised_rms(sol, sigma)
     position = sol.position_m
     while True:
@@ -193,7 +200,8 @@ def nlos_from_residuals(
         pair_row, pair_j = np.nonzero(current[rows])
         loo_mask = current[rows][pair_row]
         loo_mask[np.arange(pair_row.size), pair_j] = False
-        loo = fit(ranges[rows][pair_row], loo_mask, height[rows][pair_row], position[pair_row])
+        loo = fit(ranges[rows][pair_row], loo_mask, height[rows][pair_row], position[pair_row],
+                  None if spread is None else spread[rows][pair_row])
         loo_score = _normalised_rms(loo, sigma)
         predicted = np.linalg.norm(loo.position_m - anchors[pair_j], axis=1)
         left_out = ranges[rows[pair_row], pair_j] - predicted
@@ -230,6 +238,7 @@ def locate_uwb(
     nlos_probability: np.ndarray | None = None,
     fallback_ranges_m: np.ndarray | None = None,
     fallback_weights: np.ndarray | None = None,
+    tag_height_sigma_m: np.ndarray | None = None,
 ) -> UwbFix:
     """The v1 UWB pipeline: NLOS screen, then Filtered_LSS (seed 001) with a fallback.
 
@@ -242,6 +251,8 @@ def locate_uwb(
        Otherwise: trilateration on all ranges, NLOS ones with weight ``nlos_weight``.
     One batched ``solve_ranges`` call serves both cases.
     3. The mirror check of fixes from nearly collinear anchors (:mod:`app.estimation.mirror`).
+    With ``tag_height_sigma_m`` the final solve decides 2D or 3D by the height's
+    observability (``solve_ranges``); the screens before it are 2D at ``tag_height_m``.
 
     Parameters
     ----------
@@ -261,6 +272,8 @@ def locate_uwb(
         weights for the solve on all ranges (for example from
         ``los_classifiers.nlos_bias_correction``); by default the measured ranges with NLOS
         ones weighted ``nlos_weight``.
+    tag_height_sigma_m : (n,) float >= 0 or None, the 1-sigma of ``tag_height_m``
+        (``solve_ranges``); None: the heights are known.
 
     Returns
     -------
@@ -309,7 +322,9 @@ def locate_uwb(
         height = np.broadcast_to(np.asarray(tag_height_m, dtype=float), (n,))
         screened = np.where(power_nlos[need], np.nan, ranges[need])
         resid_nlos = nlos_from_residuals(
-            anchors, screened, tag_height_m=height[need], range_sigma_m=range_sigma_m
+            anchors, screened, tag_height_m=height[need], range_sigma_m=range_sigma_m,
+            tag_height_sigma_m=None if tag_height_sigma_m is None else np.broadcast_to(
+                np.asarray(tag_height_sigma_m, dtype=float), (n,))[need],
         )
         nlos[need] |= resid_nlos & ~has_diag[need]
 
@@ -326,7 +341,7 @@ def locate_uwb(
     weights = np.where(los_only[:, None], los.astype(float), fallback_w)
     solution = solve_ranges(
         anchors, solve_with, weights=weights, tag_height_m=tag_height_m, dimension=dimension,
-        range_sigma_m=range_sigma_m, loss=loss,
+        range_sigma_m=range_sigma_m, loss=loss, tag_height_sigma_m=tag_height_sigma_m,
     )
     if consensus.inconsistent.any():
         status = solution.status.copy()
@@ -334,7 +349,7 @@ def locate_uwb(
         solution = replace(solution, status=status)
     mirror = check_mirror(anchors, solve_with, weights, solution,
                           tag_height_m=np.broadcast_to(np.asarray(tag_height_m, dtype=float), (n,)),
-                          range_sigma_m=range_sigma_m, loss=loss)
+                          range_sigma_m=range_sigma_m, loss=loss, tag_height_sigma_m=tag_height_sigma_m)
     return UwbFix(
         solution=mirror.solution, used_mask=weights > 0, nlos_mask=nlos | wild,
         los_only=los_only & ~consensus.inconsistent, mirror=mirror,
@@ -400,6 +415,7 @@ class ScreenedUwb(_RangingMethod):
         ranges, rx, fp = batch.ranges_m, batch.rx_power_dbm, batch.fp_power_dbm
         window = batch.nlos_probability if np.isfinite(batch.nlos_probability).any() else None
         common = dict(rx_power_dbm=rx, fp_power_dbm=fp, tag_height_m=batch.tag_height_m,
+                      tag_height_sigma_m=batch.tag_height_sigma_m,
                       range_sigma_m=batch.sigma_or(self.range_sigma_m),
                       power_threshold_db=self.nlos_power_threshold_db)
         if self.rule_only:

@@ -46,7 +46,7 @@ from app.estimation.methods import ESTIMATORS, METHODS, NLOS_CLASSIFIERS, build
 from app.estimation.nlos import DEFAULT_POWER_THRESHOLD_DB, nlos_from_power
 from app.estimation.nlos_calibration import PowerThresholdCalibration, SiteDiagnosticsClassifier, SiteScaleCalibration
 from app.estimation.ranging_noise import RangingNoise
-from app.estimation.tracking import PositionTracker, TrackerSettings
+from app.estimation.tracking import PositionTracker, TrackerSettings, height_step
 from app.locating.reports import Fix, Report, UwbReport, WifiScanReport, ZoneEvent
 from app.locating.site_model import FloorModel, SiteModel
 
@@ -65,6 +65,10 @@ REASONS = {SolveStatus.NO_SIGNAL: "no_ap_in_common", SolveStatus.NOT_FITTED: "no
 class EngineSettings:
     method: str = "auto"
     default_tag_height_m: float = 1.0
+    # 1-sigma of the default height (tags that give none) and of a given one (CONTRACT §3's
+    # height_m, the deployment's tag height); see ``_heights``.
+    default_tag_height_sigma_m: float = 0.3
+    tag_height_sigma_m: float = 0.0
     range_sigma_m: float = 0.05
     # Each floor's ranging sigma estimated from its own redundant fixes
     # (:mod:`app.estimation.ranging_noise`), ``range_sigma_m`` only until it is in.
@@ -124,6 +128,8 @@ class EngineSettings:
         return cls(
             method=method or settings.method,
             default_tag_height_m=settings.default_tag_height_m,
+            default_tag_height_sigma_m=settings.default_tag_height_sigma_m,
+            tag_height_sigma_m=settings.tag_height_sigma_m,
             range_sigma_m=settings.range_sigma_m,
             range_sigma_estimate=settings.range_sigma_estimate,
             nlos_power_threshold_db=settings.nlos_power_threshold_db,
@@ -302,6 +308,8 @@ class _TagState:
     # seed 001's SVM classifies when a report does not carry its own ``samples_m``.
     ranges: dict[str, deque] = field(default_factory=dict)
     tracks: set = field(default_factory=set)
+    # The tag's height as its 3D fixes tell it (tags that give none): (z_m, var_m2, t_s).
+    height: tuple | None = None
 
 
 class Engine:
@@ -515,7 +523,7 @@ class MethodEngine:
             floor_of = np.where(votes.max(axis=1) > 0, np.argmax(votes[:, layout.vote_order], axis=1), -1)
             floor_of = np.where(floor_of >= 0, layout.vote_order[np.maximum(floor_of, 0)], -1)
         rows.fail(index[floor_of < 0], "no_anchor_on_floor")
-        heights = self._heights(model, batch)
+        heights, height_sigmas, given = self._heights(model, batch, sigmas=True)
         trained = self._trained[model.site_id]
         svm = trained.window_svm if trained is not None else None
         use_windows = self.settings.nlos_classifier == "window_svm" and svm is not None
@@ -536,15 +544,17 @@ class MethodEngine:
             elif self.settings.nlos_classifier == "diagnostics_site":
                 power_nlos, p_window = self._site_screen(model, floor, rx_f, fp_f, raw_f)
             for start, stop, sigma in self._range_sigma(model, floor, r_f, rx_f, fp_f, heights[local],
-                                                        power_nlos=power_nlos):
+                                                        height_sigmas[local], power_nlos=power_nlos):
                 seg = slice(start, stop)
-                inputs = RangeBatch(r_f[seg], rx_f[seg], fp_f[seg], heights[local][seg], p_window[seg], sigma)
+                inputs = RangeBatch(r_f[seg], rx_f[seg], fp_f[seg], heights[local][seg], p_window[seg], sigma,
+                                    height_sigmas[local][seg])
                 est = self._chain(model, floor_id, inputs, raw_ranges=raw_f[seg])
                 rows.range_sigma_m[index[local][seg]] = np.nan if sigma is None else sigma
                 rows.put(index[local][seg], est, floor=floor_id, column_ids=floor.anchor_ids,
                          heights=heights[local][seg])
             if self._online_updates(model):
                 self._online(model, floor, index[local], raw_f, heights[local], rows)
+        self._track_heights(batch, index, height_sigmas, given, rows)
 
     def _adaptive_screen(self, model: SiteModel, floor: FloorModel, rx_dbm, fp_dbm):
         """``(is_nlos, p_nlos)`` of one floor batch by the floor's own rx - fp threshold,
@@ -593,8 +603,8 @@ class MethodEngine:
         with np.errstate(invalid="ignore"):
             return has & (p >= self._site_classifier.threshold), p
 
-    def _range_sigma(self, model: SiteModel, floor: FloorModel, ranges_m, rx_dbm, fp_dbm, heights, *,
-                     power_nlos=None) -> list:
+    def _range_sigma(self, model: SiteModel, floor: FloorModel, ranges_m, rx_dbm, fp_dbm, heights,
+                     height_sigmas=None, *, power_nlos=None) -> list:
         """Segments ``(start, stop, sigma_m)`` of the floor's rows: the ranging sigma
         estimated from the residuals of the floor's earlier redundant fixes, in blocks
         counted in reports (:meth:`~app.estimation.ranging_noise.RangingNoise.feed`);
@@ -616,7 +626,8 @@ class MethodEngine:
         model.ranging_noise[floor.id] = noise  # what GET .../models shows
         if power_nlos is None:
             power_nlos, _ = nlos_from_power(rx_dbm, fp_dbm, threshold_db=self.settings.nlos_power_threshold_db)
-        segments = noise.feed(floor.anchor_positions_m, ranges_m, tag_height_m=heights, exclude=power_nlos)
+        segments = noise.feed(floor.anchor_positions_m, ranges_m, tag_height_m=heights, exclude=power_nlos,
+                              tag_height_sigma_m=height_sigmas)
         # No estimate yet (a floor's first reports): the configured LOCUS_RANGE_SIGMA_M. The
         # noisiest common hardware's sigma (UNKNOWN_SIGMA_M) would claim honest accuracies for
         # those few reports, but the tracker, tuned with the configured sigma, then lags a
@@ -655,20 +666,60 @@ class MethodEngine:
                 distances_m=[round(float(v), 4) for v in vector], x_m=float(rows.xy[i, 0]), y_m=float(rows.xy[i, 1]),
                 max_per_zone=int(limit)))
 
-    def _heights(self, model: SiteModel, batch: list) -> np.ndarray:
+    def _heights(self, model: SiteModel, batch: list, *, sigmas: bool = False):
         """(n,) each report's tag height: the report's own (CONTRACT §3: an altimeter's), else
-        the deployment's for the tag, else LOCUS_DEFAULT_TAG_HEIGHT_M."""
+        the deployment's for the tag, else the tag's tracked height (its recent 3D fixes,
+        ``_track_heights``) while that is surer than the default, else
+        LOCUS_DEFAULT_TAG_HEIGHT_M. With ``sigmas``: (heights, their 1-sigmas, given), the
+        sigma LOCUS_TAG_HEIGHT_SIGMA_M for a given height, the tracked one's own, or
+        LOCUS_DEFAULT_TAG_HEIGHT_SIGMA_M; ``given`` (n,) bool marks the given heights."""
         default = self.settings.default_tag_height_m
-        if not model.tag_heights_m:
-            heights = np.full(len(batch), default)
-        else:
-            get = model.tag_heights_m.get
-            heights = np.fromiter((get(r.tag_id, default) for r in batch), dtype=float, count=len(batch))
+        n = len(batch)
+        heights = np.full(n, default)
+        given = np.zeros(n, dtype=bool)
+        declared = model.tag_heights_m
         for k, report in enumerate(batch):
             own = getattr(report, "height_m", None)  # WiFi scans carry none
+            if own is None:
+                own = declared.get(report.tag_id) if declared else None
             if own is not None:
-                heights[k] = own
-        return heights
+                heights[k], given[k] = own, True
+        if not sigmas:
+            return heights
+        spread = np.where(given, self.settings.tag_height_sigma_m, self.settings.default_tag_height_sigma_m)
+        default_var = self.settings.default_tag_height_sigma_m ** 2
+        tags = self._tags
+        for k in np.flatnonzero(~given).tolist():
+            state = tags.get(batch[k].tag_id)
+            if state is None or state.height is None:
+                continue
+            z, var, t = state.height
+            z, var = height_step(z, var, batch[k].timestamp_s - t)
+            if var < default_var:
+                heights[k], spread[k] = z, var**0.5
+        return heights, spread, given
+
+    def _track_heights(self, batch: list, index: np.ndarray, height_sigmas: np.ndarray, given: np.ndarray,
+                       rows: _Rows) -> None:
+        """The heights of tags that give none, from their 3D fixes (those whose z sigma beats
+        the prior's): one scalar Kalman step per fix (``tracking.height_step``)."""
+        z_sigma = rows.quality.get("z_sigma_m")
+        if z_sigma is None:
+            return
+        zs = z_sigma[index].astype(float)
+        seen = np.flatnonzero(~given & rows.ok[index] & np.isfinite(zs) & (zs < height_sigmas))
+        z_fix = rows.z[index[seen]].tolist()
+        for k, z_obs, s in zip(seen.tolist(), z_fix, zs[seen].tolist()):
+            report = batch[k]
+            state = self._state(report.tag_id, report.timestamp_s)
+            if state.height is None:
+                state.height = (z_obs, s * s, report.timestamp_s)
+                continue
+            z, var, t = state.height
+            if report.timestamp_s < t:
+                continue
+            z, var = height_step(z, var, report.timestamp_s - t, z_obs, s * s)
+            state.height = (z, var, report.timestamp_s)
 
     def _chain(self, model: SiteModel, floor_id: str, inputs: RangeBatch, *, raw_ranges: np.ndarray) -> Estimate:
         """The method's ranging estimators in turn, each on the rows the previous could not fix.
@@ -861,9 +912,8 @@ class MethodEngine:
         if range_items:
             anchors[is_range] = [model.floors[w[0]].anchor_positions_m[w[1]] for _, _, w in range_items]
             distances[is_range] = [r.distance_m for _, r, _ in range_items]
-            heights[is_range] = [reports[i].height_m if reports[i].height_m is not None else
-                                 model.tag_heights_m.get(reports[i].tag_id, self.settings.default_tag_height_m)
-                                 for i, _, _ in range_items]
+            # The report's, the tag's, its tracked 3D height or the default (as fixes take them).
+            heights[is_range] = self._heights(model, [reports[i] for i, _, _ in range_items], sigmas=True)[0]
         tracker = self._trackers.get(model.site_id)
         if tracker is None:
             tracker = self._trackers[model.site_id] = PositionTracker(self.settings.tracker)

@@ -44,6 +44,9 @@ __all__ = [
     "survey_lines",
     "test_lines",
     "walk_lines",
+    "height_hall",
+    "flying_lines",
+    "flight_lines",
     "sample_in_polygon",
     "write_scenario",
     "write_jsonl",
@@ -270,6 +273,87 @@ def collinear_anchors(spread_m: float = 0.5) -> dict:
              _zone("north", "North side", _rect(0.0, 4.0, W, H), None)]
     return _deployment("collinear", "Collinear anchors (issue 10, mirror)", width=W, height=H,
                        floor_name="Corridor", walls=walls, anchors=anchors, aps=[], zones=zones, rps=[])
+
+
+def height_hall(*, anchor_z_m: float | tuple[float, ...] = 2.8) -> dict:
+    """Issue 10's height case: the open hall (14 x 9 m, 8 perimeter anchors, all LOS) with
+    the anchors at ``anchor_z_m`` (one height for all, or one per anchor in turn, e.g.
+    ``(0.5, 2.8)`` for half low and half high) and a tag that declares no height, so the
+    deployment's default tag height is all a 2D solve has. Test it with :func:`flying_lines`."""
+    doc = open_hall()
+    doc["site"] = {"id": "height-hall", "name": "Height hall (issue 10, tag height)"}
+    heights = (anchor_z_m,) if np.ndim(anchor_z_m) == 0 else tuple(anchor_z_m)
+    for i, a in enumerate(doc["anchors"]):
+        a["z_m"] = float(heights[i % len(heights)])
+    doc["tags"] = [{"id": "drone", "name": "Flying tag (no declared height)"}]
+    return doc
+
+
+def flying_lines(deployment: dict, *, rng: np.random.Generator, n_points: int = 300,
+                 z_range_m: tuple[float, float] = (0.1, 2.0), channel: UwbChannel | None = None,
+                 tag_id: str = "drone", t0_s: float = DEFAULT_T0_S, dt_s: float = 0.2) -> list[dict]:
+    """``uwb`` replay lines of a tag at random points of the deployment's zones, each at its
+    own height drawn uniformly from ``z_range_m`` (a drone, a tag on a forklift's mast):
+    the truth carries ``z_m``, the reports no ``height_m``. Each point is its own tag
+    (``{tag_id}-{i}``, as in :func:`test_lines`), so a tracker does not join the points."""
+    channel = channel or UwbChannel()
+    site = _Site(deployment)
+    floor = site.floors[0] if site.floors else "f0"
+    zl = [z for z in site.zones if z["floor"] == floor]
+    areas = np.array([polygon_area_m2(np.asarray(z["polygon"], float)) for z in zl])
+    counts = rng.multinomial(int(n_points), areas / areas.sum())
+    xy = np.vstack([sample_in_polygon(z["polygon"], c, rng) for z, c in zip(zl, counts)])
+    xy = xy[rng.permutation(xy.shape[0])]
+    z = rng.uniform(z_range_m[0], z_range_m[1], xy.shape[0])
+    anchors = site.anchors_on(floor, role="primary")
+    segs, _ = site.walls[floor]
+    obs = channel.simulate(np.column_stack([xy, z]), _anchor_xyz(anchors), segs, rng=rng)
+    lines = []
+    for i in range(xy.shape[0]):
+        ranges = [{"anchor_id": a["id"], "distance_m": _r(obs.ranges_m[i, j], 4),
+                   "rx_power_dbm": _r(obs.rx_power_dbm[i, j], 2), "fp_power_dbm": _r(obs.fp_power_dbm[i, j], 2)}
+                  for j, a in enumerate(anchors) if np.isfinite(obs.ranges_m[i, j])]
+        if ranges:
+            lines.append({"kind": "uwb", "tag_id": f"{tag_id}-{i}", "site_id": site.site_id,
+                          "timestamp": _r(t0_s + i * dt_s, 3), "gateway_id": "sim-gw", "seq": i, "ranges": ranges,
+                          "truth": {"x_m": _r(xy[i, 0], 4), "y_m": _r(xy[i, 1], 4), "z_m": _r(z[i], 3),
+                                    "floor": floor, "zone": site.zone_of(floor, xy[i])[0]}})
+    return lines
+
+
+def flight_lines(deployment: dict, *, rng: np.random.Generator, duration_s: float = 60.0, rate_hz: float = 5.0,
+                 short_every: int = 3, short_ranges: int = 3, channel: UwbChannel | None = None,
+                 tag_id: str = "drone", t0_s: float = DEFAULT_T0_S) -> list[dict]:
+    """``uwb`` replay lines of one tag flying an ellipse over the floor (centre of the floor
+    plan, semi-axes a third of its sides, 0.1 m/s^2-smooth) while its height swings between
+    0.3 and 1.7 m (period 40 s); every ``short_every``-th report keeps only its
+    ``short_ranges`` nearest anchors (the others blocked), too few to see z. No
+    ``height_m`` in the reports; the truth carries ``z_m``."""
+    channel = channel or UwbChannel()
+    site = _Site(deployment)
+    floor = site.floors[0] if site.floors else "f0"
+    plan = next(f for f in deployment["floors"] if f["id"] == floor).get("floorplan") or {}
+    w, h = float(plan.get("width_m", 10.0)), float(plan.get("height_m", 10.0))
+    t = np.arange(0.0, float(duration_s), 1.0 / float(rate_hz))
+    omega = 2 * np.pi / 30.0
+    pos = np.column_stack([w / 2 + w / 3 * np.cos(omega * t), h / 2 + h / 3 * np.sin(omega * t),
+                           1.0 + 0.7 * np.sin(2 * np.pi * t / 40.0)])
+    anchors = site.anchors_on(floor, role="primary")
+    xyz = _anchor_xyz(anchors)
+    segs, _ = site.walls[floor]
+    obs = channel.simulate(pos, xyz, segs, rng=rng)
+    lines = []
+    for i in range(t.size):
+        keep = np.arange(len(anchors))
+        if short_every and i % int(short_every) == int(short_every) - 1:
+            keep = np.argsort(np.linalg.norm(xyz[:, :2] - pos[i, :2], axis=1))[: int(short_ranges)]
+        ranges = [{"anchor_id": anchors[j]["id"], "distance_m": _r(obs.ranges_m[i, j], 4)}
+                  for j in sorted(keep.tolist()) if np.isfinite(obs.ranges_m[i, j])]
+        if ranges:
+            lines.append({"kind": "uwb", "tag_id": tag_id, "site_id": site.site_id, "timestamp": _r(t0_s + t[i], 3),
+                          "ranges": ranges, "truth": {"x_m": _r(pos[i, 0], 4), "y_m": _r(pos[i, 1], 4),
+                                                      "z_m": _r(pos[i, 2], 3), "floor": floor}})
+    return lines
 
 
 def nlos_lobby() -> dict:

@@ -7,7 +7,8 @@
 ladder through the Kalman tracker; the site has no survey, so the LOS screen fixes) and
 ``uwb`` (the screen alone). The peer is the core's estimator the method runs, on the same
 reports already in arrays: ``ScreenedUwb.predict`` (``locate_uwb``: the power screen and
-one batched ``solve_ranges``). The ratio engine / solver is what the engine's own work
+one batched ``solve_ranges``), given the height prior the engine gives these tags (they
+declare no height: ``LOCUS_DEFAULT_TAG_HEIGHT_SIGMA_M``). The ratio engine / solver is what the engine's own work
 (reports to arrays, floors, per-tag state, tracking, zones, fixes) leaves of the core's
 speed. Steady state: each run's engine has located the tags' previous 10,000 reports first.
 Each figure is the median of ``--repeats`` runs; nothing asserts on them.
@@ -23,6 +24,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -72,14 +74,22 @@ def simulate(n_reports: int, *, n_tags: int = 1000, sigma_m: float = 0.035, seed
     return reports, RangeBatch.of(ranges, rx_power_dbm=rx, fp_power_dbm=fp, tag_height_m=1.0)
 
 
+def _like_the_engine(arrays: RangeBatch, settings: EngineSettings) -> RangeBatch:
+    """The peer's arrays with the height prior the engine gives these reports (their tags
+    declare no height: the default height within LOCUS_DEFAULT_TAG_HEIGHT_SIGMA_M), so the
+    estimator does the same work in both."""
+    sigma_m = settings.default_tag_height_sigma_m
+    return replace(arrays, tag_height_sigma_m=np.full(arrays.n, sigma_m) if sigma_m > 0 else None)
+
+
 def bench(method: str, n_reports: int, repeats: int) -> dict:
     """Steady state, as a long-running server sees it: each run's engine first locates the
     tags' previous ``n_reports`` (their states and tracks exist), then the timed ones."""
     model = SiteModel.from_deployment(deployment())
     reports, arrays = simulate(2 * n_reports)
     warm, timed = reports[:n_reports], reports[n_reports:]
-    timed_arrays = arrays.take(slice(n_reports, None))
     settings = EngineSettings(method=method)
+    timed_arrays = _like_the_engine(arrays, settings).take(slice(n_reports, None))
     solver = build("uwb", settings.estimator_settings()).fit(model.floor_survey(model.floors["f0"], [],
                                                                                  tag_height_m=1.0))
     engine_s, solver_s, fixes = [], [], 0
@@ -112,6 +122,7 @@ def bench_one_per_call(method: str, n_reports: int, repeats: int) -> dict:
     reports, arrays = simulate(2 * n_reports, n_tags=50)
     warm, timed = reports[:n_reports], reports[n_reports:]
     settings = EngineSettings(method=method)
+    arrays = _like_the_engine(arrays, settings)
     solver = build("uwb", settings.estimator_settings()).fit(model.floor_survey(model.floors["f0"], [],
                                                                                  tag_height_m=1.0))
     engine_s, solver_s = [], []

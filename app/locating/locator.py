@@ -126,48 +126,28 @@ class Locator:
             return
         await self._recover_from_before_start()
         next_sweep = time.monotonic() + self._sweep_s
-        # Pipelined: a batch's fixes are stored and published while the next batch is located
-        # (storing waits on the database, locating on the CPU). The engine still sees the
-        # batches one after the other, and fixes are stored and published in batch order.
-        storing: asyncio.Task | None = None
-        try:
-            while True:
-                try:
-                    first = await asyncio.wait_for(self._queue.get(),
-                                                   timeout=max(0.0, next_sweep - time.monotonic()))
-                except asyncio.TimeoutError:
-                    if storing is not None:
-                        await storing
-                        storing = None
-                    await self._sweep(up_to=None, older_than_s=self._stale_after_s)
-                    next_sweep = time.monotonic() + self._sweep_s
-                    continue
-                chunks = [first]
-                size = len(first)
-                while size < self._batch_max and not self._queue.empty():
-                    chunks.append(self._queue.get_nowait())
-                    size += len(chunks[-1])
-                batch = [report for chunk in chunks for report in chunk]
-                submitted_at = self._submitted_at[0] if self._submitted_at else time.monotonic()
-                result = await self._locate_batch(batch)
-                if storing is not None:
-                    await storing  # the previous batch's fixes go out first
-                storing = asyncio.create_task(self._finish_queued(batch, result, len(chunks), submitted_at))
-        finally:
-            if storing is not None and not storing.done():
-                storing.cancel()
-
-    async def _finish_queued(self, batch: list[Report], result: LocateResult, chunks: int,
-                             submitted_at: float) -> None:
-        """Store and publish a queued batch, then count its queue entries done."""
-        try:
-            await self._store_and_publish(batch, result, submitted_at=submitted_at)
-        finally:
-            for _ in range(chunks):
-                self._queue.task_done()
-                self._submitted_at.popleft()
-            metrics.queue_depth.dec(len(batch))
-            metrics.locator_lag.set(self.lag_s)
+        while True:
+            try:
+                first = await asyncio.wait_for(self._queue.get(), timeout=max(0.0, next_sweep - time.monotonic()))
+            except asyncio.TimeoutError:
+                await self._sweep(up_to=None, older_than_s=self._stale_after_s)
+                next_sweep = time.monotonic() + self._sweep_s
+                continue
+            chunks = [first]
+            size = len(first)
+            while size < self._batch_max and not self._queue.empty():
+                chunks.append(self._queue.get_nowait())
+                size += len(chunks[-1])
+            batch = [report for chunk in chunks for report in chunk]
+            submitted_at = self._submitted_at[0] if self._submitted_at else time.monotonic()
+            try:
+                await self._process(batch, submitted_at=submitted_at)
+            finally:
+                for _ in chunks:
+                    self._queue.task_done()
+                    self._submitted_at.popleft()
+                metrics.queue_depth.dec(len(batch))
+                metrics.locator_lag.set(self.lag_s)
 
     async def _run_partitions(self) -> None:
         """Brokered: the log holds every report until its fixes are stored, so nothing needs
@@ -246,24 +226,13 @@ class Locator:
     async def _process(self, batch: list[Report], *, submitted_at: float | None = None) -> bool:
         """Locate, store and publish ``batch``; False when its fixes could not be stored.
         ``submitted_at``: when its oldest part was queued (monotonic), for the latency metric."""
-        result = await self._locate_batch(batch)
-        return await self._store_and_publish(batch, result, submitted_at=submitted_at)
-
-    async def _locate_batch(self, batch: list[Report]) -> LocateResult:
-        """The engine's result for ``batch``, off the event loop; an engine failure marks the
-        batch located without fixes."""
         try:
-            return await asyncio.to_thread(self._locate, batch)
+            result = await asyncio.to_thread(self._locate, batch)
         except asyncio.CancelledError:
             raise
         except Exception:
             log.exception("locating a batch of %d reports failed; they are marked located without a fix", len(batch))
-            return LocateResult(reasons=["engine_error"] * len(batch))
-
-    async def _store_and_publish(self, batch: list[Report], result: LocateResult, *,
-                                 submitted_at: float | None = None) -> bool:
-        """Store ``result``'s fixes and hand them to the outputs; False when they could not be
-        stored."""
+            result = LocateResult(reasons=["engine_error"] * len(batch))
         try:
             stored = await self._with_database(self._reports.store, batch, result)
         except asyncio.CancelledError:

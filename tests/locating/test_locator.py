@@ -1,6 +1,6 @@
-"""The locator pipelines: a batch's fixes are stored while the next batch is located, yet the
-engine sees one batch at a time, fixes are stored and published in batch order, and ``drain``
-waits for the last store."""
+"""The locator while reports keep coming: the engine sees one batch at a time, every report is
+stored once and in order, fixes are published in the order stored, and ``drain`` waits for the
+last store."""
 
 from __future__ import annotations
 
@@ -18,8 +18,8 @@ STORE_S = 0.05
 
 
 class SlowStore:
-    """A ReportStore whose writes take ``STORE_S`` (a database round trip), recording when
-    each batch was stored."""
+    """A ReportStore whose writes take ``STORE_S`` (a database round trip), recording what
+    each store held."""
 
     def __init__(self):
         self.stored: list[tuple[list[float], float, float]] = []  # (timestamps, start, end)
@@ -70,7 +70,7 @@ class TimedEngine(Engine):
             self._running.release()
 
 
-def test_batches_are_located_while_the_previous_one_is_stored_and_go_out_in_order():
+def test_reports_arriving_while_a_batch_is_stored_go_out_once_and_in_order():
     doc = square_room_deployment("pipe")
     model = SiteModel.from_deployment(doc)
     engine = TimedEngine(lambda site_id: model, EngineSettings(method="uwb"))
@@ -98,6 +98,4 @@ def test_batches_are_located_while_the_previous_one_is_stored_and_go_out_in_orde
     assert stored_at_drain == len(store.stored)  # drain waited for the last store
     assert published == timestamps  # published in the order stored
     assert engine.concurrent == 0 and store.overlapping_stores == 0
-    assert len(store.stored) >= 3
-    # Pipelined: some engine call ran while an earlier batch was being stored.
-    assert any(s0 < c0 < s1 for c0, _ in engine.calls for _, s0, s1 in store.stored)
+    assert 3 <= len(store.stored) < 30  # reports that came during a store were batched together

@@ -1,15 +1,10 @@
 """bench/accuracy.py's height part (issue 10 item 4) runs and says what the README's rows say."""
 
-import importlib.util
-from pathlib import Path
-
-BENCH = Path(__file__).resolve().parents[2] / "bench" / "accuracy.py"
+from tests.bench import load_bench
 
 
 def test_height_cases_reproduce_the_readme_claims():
-    spec = importlib.util.spec_from_file_location("bench_accuracy", BENCH)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_bench("accuracy")
     out = bench.height(quick=True)
     one = out["one_height"]
     # Anchors at one height: uwb near the unknown-height bound, no longer behind plain LLSE,

@@ -1,15 +1,10 @@
 """bench/accuracy.py's issue 10 part runs and says what the README's rows say."""
 
-import importlib.util
-from pathlib import Path
-
-BENCH = Path(__file__).resolve().parents[2] / "bench" / "accuracy.py"
+from tests.bench import load_bench
 
 
 def test_issue10_cases_reproduce_the_readme_claims():
-    spec = importlib.util.spec_from_file_location("bench_accuracy", BENCH)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_bench("accuracy")
     out = bench.issue10(quick=True)
     for m in ("uwb", "lss", "llse", "auto"):
         wild = out["wild_range"][m]

@@ -2,17 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[2]
+from tests.bench import load_bench
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("nlos_generalise", ROOT / "bench" / "nlos_generalise.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_bench("nlos_generalise")
 
 
 def test_simulated_cases_run_and_the_site_fit_beats_the_rule_on_offset_radios(tmp_path):

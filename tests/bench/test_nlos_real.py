@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 from pathlib import Path
@@ -10,14 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
+from tests.bench import ROOT, load_bench
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("nlos_real", ROOT / "bench" / "nlos_real.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_bench("nlos_real")
 
 
 def test_missing_data_prints_a_skip_note(tmp_path, capsys):

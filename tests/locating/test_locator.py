@@ -22,7 +22,7 @@ class SlowStore:
     each store held."""
 
     def __init__(self):
-        self.stored: list[tuple[list[float], float, float]] = []  # (timestamps, start, end)
+        self.stored: list[list[float]] = []  # each store's report timestamps
         self.lock = threading.Lock()
         self.active = 0
         self.overlapping_stores = 0
@@ -31,11 +31,10 @@ class SlowStore:
         with self.lock:
             self.active += 1
             self.overlapping_stores += self.active > 1
-        start = time.monotonic()
         time.sleep(STORE_S)
         with self.lock:
             self.active -= 1
-        self.stored.append(([r.timestamp_s for r in batch], start, time.monotonic()))
+        self.stored.append([r.timestamp_s for r in batch])
         return result
 
     def newest_ids(self):
@@ -49,11 +48,10 @@ class SlowStore:
 
 
 class TimedEngine(Engine):
-    """The real engine, noting when each call ran and whether two ever ran at once."""
+    """The real engine, noting whether two calls ever ran at once."""
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
-        self.calls: list[tuple[float, float]] = []
         self.concurrent = 0
         self._running = threading.Lock()
 
@@ -62,10 +60,7 @@ class TimedEngine(Engine):
             self.concurrent += 1
             self._running.acquire()
         try:
-            start = time.monotonic()
-            out = super().locate(batch)
-            self.calls.append((start, time.monotonic()))
-            return out
+            return super().locate(batch)
         finally:
             self._running.release()
 
@@ -93,7 +88,7 @@ def test_reports_arriving_while_a_batch_is_stored_go_out_once_and_in_order():
         return done
 
     stored_at_drain = asyncio.run(run())
-    timestamps = [t for batch, _, _ in store.stored for t in batch]
+    timestamps = [t for batch in store.stored for t in batch]
     assert timestamps == [100.0 + k for k in range(30)]  # every report stored once, in order
     assert stored_at_drain == len(store.stored)  # drain waited for the last store
     assert published == timestamps  # published in the order stored

@@ -386,6 +386,8 @@ class ScreenedUwb(_RangingMethod):
     rule_only : Filtered_LSS: no down-weighting, labels "uwb" (LOS only) or "lss".
     """
 
+    screens_los = True
+
     def __init__(self, *, range_sigma_m: float = 0.05, nlos_power_threshold_db: float = DEFAULT_POWER_THRESHOLD_DB,
                  nlos_weight: float = 0.1, nlos_classifier: str = "rule", nlos_model: dict | None = None,
                  rule_only: bool = False):

@@ -1291,6 +1291,9 @@ class _RangingMethod:
 
     kind = "uwb"
     requires_survey = False
+    # Its LOS-only fixes are least squares on LOS-screened ranges (their residuals measure
+    # the ranging noise: app.estimation.ranging_noise.fix_residuals).
+    screens_los = False
 
     def fit(self, survey: Survey):
         self.anchor_positions_m_ = _as_anchors(survey.anchor_positions_m)

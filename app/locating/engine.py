@@ -45,7 +45,7 @@ from app.estimation.los_classifiers import DiagnosticsClassifier, NlosBiasModel,
 from app.estimation.methods import ESTIMATORS, METHODS, NLOS_CLASSIFIERS, build
 from app.estimation.nlos import DEFAULT_POWER_THRESHOLD_DB, nlos_from_power
 from app.estimation.nlos_calibration import PowerThresholdCalibration, SiteDiagnosticsClassifier, SiteScaleCalibration
-from app.estimation.ranging_noise import RangingNoise
+from app.estimation.ranging_noise import RangingNoise, fix_residuals
 from app.estimation.tracking import PositionTracker, TrackerSettings, height_step
 from app.locating.reports import Fix, Report, UwbReport, WifiScanReport, ZoneEvent
 from app.locating.site_model import FloorModel, SiteModel
@@ -543,15 +543,30 @@ class MethodEngine:
                 power_nlos, p_window = self._adaptive_screen(model, floor, rx_f, fp_f)
             elif self.settings.nlos_classifier == "diagnostics_site":
                 power_nlos, p_window = self._site_screen(model, floor, rx_f, fp_f, raw_f)
-            for start, stop, sigma in self._range_sigma(model, floor, r_f, rx_f, fp_f, heights[local],
-                                                        height_sigmas[local], power_nlos=power_nlos):
-                seg = slice(start, stop)
+            noise = self._floor_noise(model, floor)
+            if noise is not None and power_nlos is None:
+                power_nlos, _ = nlos_from_power(rx_f, fp_f, threshold_db=self.settings.nlos_power_threshold_db)
+            start = 0
+            while start < local.size:
+                # Segments end where the floor's ranging-noise blocks do (RangingNoise).
+                count, sigma = (local.size, None) if noise is None else noise.segment(local.size - start)
+                if noise is not None and sigma is None:
+                    # No estimate yet (a floor's first reports): the configured
+                    # LOCUS_RANGE_SIGMA_M. The noisiest common hardware's sigma (UNKNOWN_SIGMA_M)
+                    # would claim honest accuracies for those few reports, but the tracker,
+                    # tuned with the configured sigma, then lags a walking tag and gates its
+                    # exact fixes.
+                    sigma = self.settings.range_sigma_m
+                seg = slice(start, start + count)
                 inputs = RangeBatch(r_f[seg], rx_f[seg], fp_f[seg], heights[local][seg], p_window[seg], sigma,
                                     height_sigmas[local][seg])
-                est = self._chain(model, floor_id, inputs, raw_ranges=raw_f[seg])
+                est, screened = self._chain(model, floor_id, inputs, raw_ranges=raw_f[seg])
                 rows.range_sigma_m[index[local][seg]] = np.nan if sigma is None else sigma
                 rows.put(index[local][seg], est, floor=floor_id, column_ids=floor.anchor_ids,
                          heights=heights[local][seg])
+                if noise is not None:
+                    self._feed_noise(noise, floor, inputs, est, screened, power_nlos[seg])
+                start += count
             if self._online_updates(model):
                 self._online(model, floor, index[local], raw_f, heights[local], rows)
         self._track_heights(batch, index, height_sigmas, given, rows)
@@ -603,15 +618,13 @@ class MethodEngine:
         with np.errstate(invalid="ignore"):
             return has & (p >= self._site_classifier.threshold), p
 
-    def _range_sigma(self, model: SiteModel, floor: FloorModel, ranges_m, rx_dbm, fp_dbm, heights,
-                     height_sigmas=None, *, power_nlos=None) -> list:
-        """Segments ``(start, stop, sigma_m)`` of the floor's rows: the ranging sigma
-        estimated from the residuals of the floor's earlier redundant fixes, in blocks
-        counted in reports (:meth:`~app.estimation.ranging_noise.RangingNoise.feed`);
-        the setting (LOCUS_RANGE_SIGMA_M) until enough are in; None (the
-        setting) with LOCUS_RANGE_SIGMA_ESTIMATE off."""
+    def _floor_noise(self, model: SiteModel, floor: FloorModel) -> RangingNoise | None:
+        """The floor's ranging-noise estimate (:class:`~app.estimation.ranging_noise.RangingNoise`:
+        the sigma from the residuals of its earlier redundant fixes, in blocks counted in
+        reports), with the survey's residuals as its prior; None with
+        LOCUS_RANGE_SIGMA_ESTIMATE off (the setting locates)."""
         if not self.settings.range_sigma_estimate:
-            return [(0, ranges_m.shape[0], None)]
+            return None
         key = (model.site_id, model.geometry_key(), floor.id)
         noise = self._noise.get(key)
         if noise is None:
@@ -624,16 +637,27 @@ class MethodEngine:
             noise.prior(survey)
             noise.prior_of = trained
         model.ranging_noise[floor.id] = noise  # what GET .../models shows
-        if power_nlos is None:
-            power_nlos, _ = nlos_from_power(rx_dbm, fp_dbm, threshold_db=self.settings.nlos_power_threshold_db)
-        segments = noise.feed(floor.anchor_positions_m, ranges_m, tag_height_m=heights, exclude=power_nlos,
-                              tag_height_sigma_m=height_sigmas)
-        # No estimate yet (a floor's first reports): the configured LOCUS_RANGE_SIGMA_M. The
-        # noisiest common hardware's sigma (UNKNOWN_SIGMA_M) would claim honest accuracies for
-        # those few reports, but the tracker, tuned with the configured sigma, then lags a
-        # walking tag and gates its exact fixes.
-        cold = self.settings.range_sigma_m
-        return [(start, stop, cold if sigma is None else sigma) for start, stop, sigma in segments]
+        return noise
+
+    def _feed_noise(self, noise: RangingNoise, floor: FloorModel, inputs: RangeBatch, est: Estimate,
+                    screened: np.ndarray, power_nlos: np.ndarray) -> None:
+        """One located segment into the floor's noise estimate. The rows an estimator with
+        LOS-screened least-squares fixes (``uwb``, ``filtered_lss``) fixed LOS-only give
+        their fixes' residuals (no second solve); the others (other methods' fixes, FAUL's,
+        failed rows) give their reports, which the estimate fits when their block is complete."""
+        anchors = floor.anchor_positions_m
+        rows = screened & est.los_only
+        fitted = est.used_mask & ~est.nlos_mask & rows[:, None]
+        candidates = np.isfinite(inputs.ranges_m) & ~power_nlos & rows[:, None]
+        z = est.position_m[:, 2]
+        # A 3D fix moved z off the height it was given; a 2D one kept it.
+        three_d = np.isfinite(z) & (np.abs(z - inputs.tag_height_m) > 1e-6)
+        residuals = fix_residuals(anchors, inputs.ranges_m, est.position_m, fitted, candidates, three_d)
+        rest = np.flatnonzero(~rows)
+        spread = inputs.tag_height_sigma_m
+        noise.take(inputs.n, residuals=residuals, anchor_positions_m=anchors, ranges_m=inputs.ranges_m[rest],
+                   tag_height_m=inputs.tag_height_m[rest], exclude=power_nlos[rest],
+                   tag_height_sigma_m=None if spread is None else spread[rest])
 
     def _online_updates(self, model: SiteModel) -> bool:
         on = model.faul_online_updates
@@ -721,10 +745,14 @@ class MethodEngine:
             z, var = height_step(z, var, report.timestamp_s - t, z_obs, s * s)
             state.height = (z, var, report.timestamp_s)
 
-    def _chain(self, model: SiteModel, floor_id: str, inputs: RangeBatch, *, raw_ranges: np.ndarray) -> Estimate:
-        """The method's ranging estimators in turn, each on the rows the previous could not fix.
-        Survey methods (FAUL) see the measured ranges; the screens see the window means."""
+    def _chain(self, model: SiteModel, floor_id: str, inputs: RangeBatch, *,
+               raw_ranges: np.ndarray) -> tuple[Estimate, np.ndarray]:
+        """The method's ranging estimators in turn, each on the rows the previous could not fix,
+        and (n,) bool: the rows an estimator with LOS-screened least-squares fixes
+        (``screens_los``) fixed. Survey methods (FAUL) see the measured ranges; the screens
+        see the window means."""
         est = None
+        screened = np.zeros(inputs.n, dtype=bool)
         for name in self.spec.uwb:
             estimator = self._estimator(model, name, floor_id)
             if estimator is None:  # a survey method the site's survey has not fitted (yet)
@@ -735,9 +763,11 @@ class MethodEngine:
             given = inputs if not ESTIMATORS[name].requires_survey else replace(inputs, ranges_m=raw_ranges)
             sub = estimator.predict(given.take(todo) if est is not None else given)
             est = sub if est is None else est.where(todo, sub)
+            if ESTIMATORS[name].cls.screens_los:
+                screened[todo] = sub.ok
         if est is None:
             est = Estimate.failed(inputs.n, inputs.ranges_m.shape[1], SolveStatus.NOT_FITTED, label=self.spec.uwb[-1])
-        return est
+        return est, screened
 
     def _windows(self, svm, model: SiteModel, floor: FloorModel, reports: list[UwbReport], ranges_m: np.ndarray,
                  *, history: bool = True):
@@ -1007,28 +1037,58 @@ class MethodEngine:
         result.fixes, result.report_indices = fixes, picked
         result.online_fingerprints = rows.online
         events = result.events
-        for i, fix, zone in zip(picked, fixes, zones):
+        outside = self._outside_zone_m(picked, fixes, states, models)
+        for k, (i, fix, zone) in enumerate(zip(picked, fixes, zones)):
             state = states[i]
             if zone != state.zone_id or state.pending_zone is not None:
-                self._zone_events(state, fix, models[fix.site_id], events)
+                self._zone_events(state, fix, models[fix.site_id], events, outside.get(k))
             fix.occupied_zone_id = state.zone_id
         return result
 
-    def _zone_events(self, state: _TagState, fix: Fix, model: SiteModel, events: list[ZoneEvent]) -> None:
+    @staticmethod
+    def _outside_zone_m(picked: list, fixes: list, states: list, models: dict) -> dict:
+        """``{k: (zone_id, metres)}``: how far fix k lies outside the zone its tag held when
+        the batch began, for the fixes that left it on the same floor (what the hysteresis
+        asks), one polygon distance per zone for the batch."""
+        wanted: dict[tuple, list[int]] = {}
+        for k, (i, fix) in enumerate(zip(picked, fixes)):
+            state = states[i]
+            if state.zone_id is not None and fix.zone_id != state.zone_id and fix.floor == state.floor:
+                wanted.setdefault((fix.site_id, state.floor, state.zone_id), []).append(k)
+        out = {}
+        for (site_id, floor_id, zone_id), ks in wanted.items():
+            floor = models[site_id].floors.get(floor_id)
+            polygon = floor.zone_polygon(zone_id) if floor is not None else None
+            if polygon is None:
+                continue
+            points = np.array([[fixes[k].x_m, fixes[k].y_m] for k in ks])
+            for k, d in zip(ks, distance_to_polygon_m(points, polygon).tolist()):
+                out[k] = (zone_id, d)
+        return out
+
+    def _zone_events(self, state: _TagState, fix: Fix, model: SiteModel, events: list[ZoneEvent],
+                     outside: tuple | None = None) -> None:
         """Enter and exit events with hysteresis and a minimum dwell.
 
         The tag stays in its zone while its fix lies within ``zone_margin_m`` of the zone
         (inside, or just outside); a different zone (or none) must then hold for
         ``zone_dwell_s`` of report time before the change counts, and its events carry the time
         the change began. A tag walking through a doorway makes one exit and one enter; one
-        standing in it, or a fix flicking across the line, makes none."""
+        standing in it, or a fix flicking across the line, makes none. ``outside``: ``(zone_id,
+        metres)``, how far the fix lies outside that zone, where the batch knows it
+        (``_outside_zone_m``)."""
         margin_m = self.settings.zone_margin_m if model.zone_margin_m is None else model.zone_margin_m
         dwell_s = self.settings.zone_dwell_s if model.zone_dwell_s is None else model.zone_dwell_s
         seen = (fix.zone_id, fix.floor)
         if state.zone_id is not None and fix.zone_id != state.zone_id and fix.floor == state.floor:
-            floor = model.floors.get(state.floor)
-            polygon = floor.zone_polygon(state.zone_id) if floor is not None else None
-            if polygon is not None and distance_to_polygon_m(np.array([[fix.x_m, fix.y_m]]), polygon)[0] <= margin_m:
+            if outside is not None and outside[0] == state.zone_id:
+                distance_m = outside[1]
+            else:  # the tag changed zone earlier in this batch
+                floor = model.floors.get(state.floor)
+                polygon = floor.zone_polygon(state.zone_id) if floor is not None else None
+                distance_m = (np.inf if polygon is None
+                              else float(distance_to_polygon_m(np.array([[fix.x_m, fix.y_m]]), polygon)[0]))
+            if distance_m <= margin_m:
                 seen = (state.zone_id, state.floor)  # still within the zone's margin
         if seen[0] == state.zone_id:
             state.pending_zone = None

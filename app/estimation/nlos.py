@@ -138,6 +138,8 @@ def nlos_from_residuals(
     threshold_sigma: float = 3.0,
     min_ranges: int = 4,
     tag_height_sigma_m: np.ndarray | None = None,
+    prefit: RangeSolution | None = None,
+    prefit_rows: np.ndarray | None = None,
 ) -> np.ndarray:
     """NLOS ranges by residual consistency, for reports without channel diagnostics.
 
@@ -161,6 +163,10 @@ def nlos_from_residuals(
     min_ranges : int >= 4, reports with fewer ranges are not tested (no redundancy to
         tell which range is wrong).
     tag_height_sigma_m : (n,) float >= 0 or None, the 1-sigma of ``tag_height_m``.
+    prefit, prefit_rows : a :class:`RangeSolution` of the n reports and (n,) bool, the rows
+        of it that are this function's first fit (all of the row's ranges, solved as here:
+        2D without ``tag_height_sigma_m``, "auto" with it, ``range_sigma_m``, linear loss);
+        those rows are not solved again.
 
     Returns
     -------
@@ -188,7 +194,14 @@ def nlos_from_residuals(
             tag_height_sigma_m=s, range_sigma_m=sigma, initial_position_m=start,
         )
 
-    sol = fit(ranges[rows], current[rows], height[rows], s=None if spread is None else spread[rows])
+    given = np.zeros(rows.size, dtype=bool) if prefit_rows is None else np.asarray(prefit_rows, dtype=bool)[rows]
+    if given.all():
+        sol = prefit.take(rows)
+    else:
+        todo = rows[~given]
+        sol = fit(ranges[todo], current[todo], height[todo], s=None if spread is None else spread[todo])
+        if given.any():
+            sol = prefit.take(rows).where(~given, sol)
     score = _normalised_rms(sol, sigma)
     position = sol.position_m
     while True:
@@ -306,25 +319,43 @@ def locate_uwb(
     has_diag &= valid
     power_nlos &= valid
 
+    # One fit of every report's ranges, solved as the final solve solves (``full``): it is
+    # the consensus check's full fit, the residual screen's first fit where the screen sees
+    # every range, and the final fix of a report where nothing is dropped (most reports),
+    # so a clean report costs one solve, not three.
+    final = dict(tag_height_m=tag_height_m, dimension=dimension, range_sigma_m=range_sigma_m, loss=loss,
+                 tag_height_sigma_m=tag_height_sigma_m)
+    full = solve_ranges(anchors, ranges, **final)
+    fine = (full.status == SolveStatus.OK) | (full.status == SolveStatus.NOT_CONVERGED)
+
     # Wild ranges first (app.estimation.consensus): a range tens of metres off is no NLOS
     # excess to down-weight, and a fit pulled by it leaves the residual screen nothing to
     # start from. Ranges outside the consistent subset are dropped (and reported NLOS).
-    consensus = consistent_ranges(anchors, ranges, tag_height_m=tag_height_m)
+    consensus = consistent_ranges(anchors, ranges, tag_height_m=tag_height_m,
+                                  position_m=np.where(fine[:, None], full.position_m, np.nan),
+                                  converged_mask=full.status == SolveStatus.OK)
     wild = valid & ~consensus.used_mask
     valid = valid & consensus.used_mask
     ranges = np.where(valid, ranges, np.nan)
     has_diag &= valid
     power_nlos &= valid
+    # Reports whose every range is still in: ``full`` is their fit of all ranges.
+    whole = ~wild.any(axis=1)
 
     nlos = power_nlos.copy()
     need = np.flatnonzero((valid & ~has_diag).any(axis=1))
     if need.size:
         height = np.broadcast_to(np.asarray(tag_height_m, dtype=float), (n,))
+        spread = None if tag_height_sigma_m is None else np.broadcast_to(
+            np.asarray(tag_height_sigma_m, dtype=float), (n,))
         screened = np.where(power_nlos[need], np.nan, ranges[need])
+        # The screen solves 2D without a height sigma and "auto" with one, linear loss.
+        same_fit = loss == "linear" and dimension == ("2d" if spread is None else "auto")
         resid_nlos = nlos_from_residuals(
             anchors, screened, tag_height_m=height[need], range_sigma_m=range_sigma_m,
-            tag_height_sigma_m=None if tag_height_sigma_m is None else np.broadcast_to(
-                np.asarray(tag_height_sigma_m, dtype=float), (n,))[need],
+            tag_height_sigma_m=None if spread is None else spread[need],
+            prefit=full.take(need) if same_fit else None,
+            prefit_rows=(whole & ~power_nlos.any(axis=1))[need] if same_fit else None,
         )
         nlos[need] |= resid_nlos & ~has_diag[need]
 
@@ -339,10 +370,17 @@ def locate_uwb(
         fallback_w = np.where(valid, np.asarray(fallback_weights, dtype=float).reshape(n, m), 0.0)
         solve_with = np.where(los_only[:, None], ranges, np.where(valid, mitigated, np.nan))
     weights = np.where(los_only[:, None], los.astype(float), fallback_w)
-    solution = solve_ranges(
-        anchors, solve_with, weights=weights, tag_height_m=tag_height_m, dimension=dimension,
-        range_sigma_m=range_sigma_m, loss=loss, tag_height_sigma_m=tag_height_sigma_m,
-    )
+    # Every range in and LOS: the final solve is ``full``'s (the same ranges, unit weights).
+    again = np.flatnonzero(~(whole & los_only & ~nlos.any(axis=1)))
+    solution = full
+    if again.size:
+        heights = np.broadcast_to(np.asarray(tag_height_m, dtype=float), (n,))[again]
+        spreads = None if tag_height_sigma_m is None else np.broadcast_to(
+            np.asarray(tag_height_sigma_m, dtype=float), (n,))[again]
+        solution = full.where(again, solve_ranges(
+            anchors, solve_with[again], weights=weights[again], tag_height_m=heights, dimension=dimension,
+            range_sigma_m=range_sigma_m, loss=loss, tag_height_sigma_m=spreads,
+        ))
     if consensus.inconsistent.any():
         status = solution.status.copy()
         status[consensus.inconsistent] = SolveStatus.INCONSISTENT_RANGES

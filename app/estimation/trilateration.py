@@ -24,7 +24,7 @@ propagated to second order (``_height_error_covariance``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Literal
 
 import numpy as np
@@ -122,6 +122,20 @@ class RangeSolution:
     def ok(self) -> np.ndarray:
         """(n,) bool, status == OK."""
         return self.status == SolveStatus.OK
+
+    def take(self, rows) -> RangeSolution:
+        """The rows ``rows`` (indices or a boolean mask)."""
+        return RangeSolution(**{f.name: getattr(self, f.name)[rows] for f in fields(self)})
+
+    def where(self, rows, other: RangeSolution) -> RangeSolution:
+        """This solution with ``rows`` (indices or a mask) replaced by ``other``'s rows
+        (``other`` has exactly those rows)."""
+        def put(name):
+            out = getattr(self, name).copy()
+            out[rows] = getattr(other, name)
+            return out
+
+        return RangeSolution(**{f.name: put(f.name) for f in fields(self)})
 
 
 # --------------------------------------------------------------------------- validation

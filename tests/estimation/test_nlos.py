@@ -159,3 +159,41 @@ def test_locate_uwb_fallback_covariance_grows_with_the_down_weighted_nlos_bias()
     err = np.linalg.norm(biased.solution.position_m[:, :2] - tags[:, :2], axis=1)
     unscaled = biased.solution.accuracy_m / np.sqrt(biased.solution.variance_factor)
     assert np.mean(err <= biased.solution.accuracy_m) > np.mean(err <= unscaled) + 0.3
+
+
+@pytest.mark.parametrize("heights", ["known", "uncertain"])
+def test_a_clean_report_costs_one_solve_and_a_screened_one_is_solved_again(monkeypatch, heights):
+    """The fit of every range serves the consensus check, the residual screen's first fit and
+    the final fix of a report where nothing is dropped; a report with a dropped range is
+    solved again without it, as it was before the shortcut (the final solve on its LOS
+    ranges alone)."""
+    import app.estimation.nlos as nlos_module
+    from app.estimation.trilateration import solve_ranges
+
+    spread = None if heights == "known" else np.full(40, 0.3)
+    dimension = "2d" if spread is None else "auto"
+    tags = tags_in_room(40, seed=40)
+    clean = noisy_ranges(SIX, tags, seed=41)
+    calls = []
+
+    def counted(*args, **kwargs):
+        calls.append(np.shape(args[1])[0])
+        return solve_ranges(*args, **kwargs)
+
+    monkeypatch.setattr(nlos_module, "solve_ranges", counted)
+    fix = locate_uwb(SIX, clean, tag_height_m=1.0, tag_height_sigma_m=spread, dimension=dimension)
+    assert calls == [40]  # the residual screen found nothing: no leave-one-out round either
+    alone = solve_ranges(SIX, clean, tag_height_m=1.0, tag_height_sigma_m=spread, dimension=dimension)
+    np.testing.assert_array_equal(fix.solution.position_m, alone.position_m)
+    np.testing.assert_array_equal(fix.solution.covariance_m2, alone.covariance_m2)
+
+    biased = clean.copy()
+    biased[:5, 2] += 1.5  # five reports with one NLOS range, no diagnostics
+    calls.clear()
+    fix = locate_uwb(SIX, biased, tag_height_m=1.0, tag_height_sigma_m=spread, dimension=dimension)
+    assert fix.nlos_mask[:5, 2].all() and not fix.nlos_mask[5:].any()
+    assert calls[-1] == 5  # only the screened reports are solved again
+    without = solve_ranges(SIX, np.where(fix.nlos_mask, np.nan, biased)[:5], tag_height_m=1.0,
+                           tag_height_sigma_m=None if spread is None else spread[:5], dimension=dimension)
+    np.testing.assert_array_equal(fix.solution.position_m[:5], without.position_m)
+    np.testing.assert_array_equal(fix.solution.position_m[5:], alone.position_m[5:])

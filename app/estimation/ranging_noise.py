@@ -85,7 +85,7 @@ def normalised_residuals(anchor_positions_m: np.ndarray, ranges_m: np.ndarray, p
     flat = np.ones(r.shape[0], dtype=bool) if three_d is None else ~np.asarray(three_d, dtype=bool)
     u[flat, :, 2] = 0.0
     fitted = np.where(used[..., None], u, 0.0)
-    G = np.einsum("nmi,nmj->nij", fitted, fitted)
+    G = np.matmul(fitted.transpose(0, 2, 1), fitted)
     G[flat, 2, 2] = 1.0  # z is no unknown of a 2D fit (its u_z are 0: h is unchanged)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         # Invertible, and not nearly singular: det against the cube of the mean eigenvalue
@@ -93,7 +93,8 @@ def normalised_residuals(anchor_positions_m: np.ndarray, ranges_m: np.ndarray, p
         scale = np.trace(G, axis1=1, axis2=2) / 3.0
         ok = np.isfinite(G).all(axis=(1, 2)) & (np.linalg.det(G) > 1e-10 * scale**3)
         Gi = np.linalg.inv(np.where(ok[:, None, None], G, np.eye(3)))
-        h = np.einsum("nmi,nij,nmj->nm", np.nan_to_num(u), Gi, np.nan_to_num(u))
+        u = np.nan_to_num(u)
+        h = (np.matmul(u, Gi) * u).sum(axis=2)
         inside = r / np.sqrt(1.0 - h)
         outside = r / np.sqrt(1.0 + h)
     z = np.where(used & (h < 0.999), inside, np.nan)

@@ -225,6 +225,9 @@ class _Rows:
         self.range_sigma_m = np.full(n, np.nan)
         self.quality: dict[str, np.ndarray] = {}
         self.online: list[OnlineFingerprint] = []
+        # (rows, their height sigmas, given) of each UWB floor batch: its fixes' z feed the
+        # tags' tracked heights once the batch's tag states are known (_track_heights).
+        self.heights_to_track: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
     def fail(self, rows, reason: str) -> None:
         self.ok[rows] = False
@@ -459,6 +462,7 @@ class MethodEngine:
             self._scans(model, reports, index[~is_uwb], rows)
         states: list[_TagState] = []
         paired = self._pair(reports, times, rows, states)
+        self._track_heights(reports, states, rows)
         if self.spec.combine == "fuse":
             self._fuse(paired, rows)
         elif self.spec.combine == "select":
@@ -569,7 +573,7 @@ class MethodEngine:
                 start += count
             if self._online_updates(model):
                 self._online(model, floor, index[local], raw_f, heights[local], rows)
-        self._track_heights(batch, index, height_sigmas, given, rows)
+        rows.heights_to_track.append((index, height_sigmas, given))
 
     def _adaptive_screen(self, model: SiteModel, floor: FloorModel, rx_dbm, fp_dbm):
         """``(is_nlos, p_nlos)`` of one floor batch by the floor's own rx - fp threshold,
@@ -723,27 +727,27 @@ class MethodEngine:
                 heights[k], spread[k] = z, var**0.5
         return heights, spread, given
 
-    def _track_heights(self, batch: list, index: np.ndarray, height_sigmas: np.ndarray, given: np.ndarray,
-                       rows: _Rows) -> None:
+    def _track_heights(self, reports: Sequence[Report], states: list, rows: _Rows) -> None:
         """The heights of tags that give none, from their 3D fixes (those whose z sigma beats
-        the prior's): one scalar Kalman step per fix (``tracking.height_step``)."""
+        the prior's): one scalar Kalman step per fix (``tracking.height_step``), in report
+        order; ``states`` are the reports' tag states (``_pair``)."""
         z_sigma = rows.quality.get("z_sigma_m")
         if z_sigma is None:
             return
-        zs = z_sigma[index].astype(float)
-        seen = np.flatnonzero(~given & rows.ok[index] & np.isfinite(zs) & (zs < height_sigmas))
-        z_fix = rows.z[index[seen]].tolist()
-        for k, z_obs, s in zip(seen.tolist(), z_fix, zs[seen].tolist()):
-            report = batch[k]
-            state = self._state(report.tag_id, report.timestamp_s)
-            if state.height is None:
-                state.height = (z_obs, s * s, report.timestamp_s)
-                continue
-            z, var, t = state.height
-            if report.timestamp_s < t:
-                continue
-            z, var = height_step(z, var, report.timestamp_s - t, z_obs, s * s)
-            state.height = (z, var, report.timestamp_s)
+        for index, height_sigmas, given in rows.heights_to_track:
+            zs = z_sigma[index].astype(float)
+            seen = index[np.flatnonzero(~given & rows.ok[index] & np.isfinite(zs) & (zs < height_sigmas))]
+            for i, z_obs, s in zip(seen.tolist(), rows.z[seen].tolist(), z_sigma[seen].astype(float).tolist()):
+                state = states[i]
+                t_s = reports[i].timestamp_s
+                if state.height is None:
+                    state.height = (z_obs, s * s, t_s)
+                    continue
+                z, var, t = state.height
+                if t_s < t:
+                    continue
+                z, var = height_step(z, var, t_s - t, z_obs, s * s)
+                state.height = (z, var, t_s)
 
     def _chain(self, model: SiteModel, floor_id: str, inputs: RangeBatch, *,
                raw_ranges: np.ndarray) -> tuple[Estimate, np.ndarray]:
@@ -1133,35 +1137,47 @@ class MethodEngine:
             self._tags[tag_id] = _TagState(zone_id=zone_id, floor=floor)
 
 
-_ABSENT = object()
 
 
 def _qualities(rows: _Rows, ok: np.ndarray) -> list[dict | None]:
     """Each fixed row's quality figures (CONTRACT §4's fields aside): its 2x2 horizontal
-    covariance (m2) and, where the method gives them, GDOP, residual RMS, tracking flags."""
+    covariance (m2) and, where the method gives them, GDOP, residual RMS, tracking flags.
+    A figure a row lacks (NaN, None) is absent from its dict; figures every row has go in
+    with one ``dict(zip(...))`` per row, the others row by row."""
     out: list[dict | None] = [None] * rows.ok.size
-    keys, columns = [], []
+    dense_keys, dense, sparse = [], [], []
     for key, values in rows.quality.items():
         if values.dtype == object:
             column = values[ok].tolist()
             if key == "selection_tau":  # None (-inf: "always WiFi") where chosen, absent elsewhere
-                column = [v if chosen else _ABSENT for v, chosen in zip(column, rows.selected[ok].tolist())]
+                present = rows.selected[ok]
             else:
-                column = [_ABSENT if v is None else v for v in column]
+                present = np.array([v is not None for v in column], dtype=bool)
         else:
             picked = values[ok]
-            column = np.where(np.isfinite(picked), picked, np.nan).tolist()
-            column = [_ABSENT if v != v else v for v in column]
-        keys.append(key)
-        columns.append(column)
+            present = np.isfinite(picked)
+            column = picked.tolist()
+        if present.all():
+            dense_keys.append(key)
+            dense.append(column)
+        elif present.any():
+            sparse.append((key, column, present.tolist()))
     P = rows.P[ok]
     finite = np.isfinite(P).all(axis=(1, 2))
-    keys.append("covariance_m2")
     cov = np.round(P, 8).tolist()
-    columns.append([c if f else _ABSENT for c, f in zip(cov, finite.tolist())])
-    for i, values in zip(ok.tolist(), zip(*columns)):
-        out[i] = (dict(zip(keys, values)) if _ABSENT not in values
-                  else {k: v for k, v in zip(keys, values) if v is not _ABSENT})
+    if finite.all():
+        dense_keys.append("covariance_m2")
+        dense.append(cov)
+    elif finite.any():
+        sparse.append(("covariance_m2", cov, finite.tolist()))
+    picked = ok.tolist()
+    dicts = [dict(zip(dense_keys, values)) for values in zip(*dense)] if dense else [{} for _ in picked]
+    for key, column, present in sparse:
+        for d, v, has in zip(dicts, column, present):
+            if has:
+                d[key] = v
+    for i, d in zip(picked, dicts):
+        out[i] = d
     return out
 
 

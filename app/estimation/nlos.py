@@ -323,15 +323,17 @@ def locate_uwb(
     # the consensus check's full fit, the residual screen's first fit where the screen sees
     # every range, and the final fix of a report where nothing is dropped (most reports),
     # so a clean report costs one solve, not three.
-    final = dict(tag_height_m=tag_height_m, dimension=dimension, range_sigma_m=range_sigma_m, loss=loss,
-                 tag_height_sigma_m=tag_height_sigma_m)
-    full = solve_ranges(anchors, ranges, **final)
+    height = np.broadcast_to(np.asarray(tag_height_m, dtype=float), (n,))
+    spread = None if tag_height_sigma_m is None else np.broadcast_to(
+        np.asarray(tag_height_sigma_m, dtype=float), (n,))
+    full = solve_ranges(anchors, ranges, tag_height_m=height, dimension=dimension, range_sigma_m=range_sigma_m,
+                        loss=loss, tag_height_sigma_m=spread)
     fine = (full.status == SolveStatus.OK) | (full.status == SolveStatus.NOT_CONVERGED)
 
     # Wild ranges first (app.estimation.consensus): a range tens of metres off is no NLOS
     # excess to down-weight, and a fit pulled by it leaves the residual screen nothing to
     # start from. Ranges outside the consistent subset are dropped (and reported NLOS).
-    consensus = consistent_ranges(anchors, ranges, tag_height_m=tag_height_m,
+    consensus = consistent_ranges(anchors, ranges, tag_height_m=height,
                                   position_m=np.where(fine[:, None], full.position_m, np.nan),
                                   converged_mask=full.status == SolveStatus.OK)
     wild = valid & ~consensus.used_mask
@@ -345,9 +347,6 @@ def locate_uwb(
     nlos = power_nlos.copy()
     need = np.flatnonzero((valid & ~has_diag).any(axis=1))
     if need.size:
-        height = np.broadcast_to(np.asarray(tag_height_m, dtype=float), (n,))
-        spread = None if tag_height_sigma_m is None else np.broadcast_to(
-            np.asarray(tag_height_sigma_m, dtype=float), (n,))
         screened = np.where(power_nlos[need], np.nan, ranges[need])
         # The screen solves 2D without a height sigma and "auto" with one, linear loss.
         same_fit = loss == "linear" and dimension == ("2d" if spread is None else "auto")
@@ -374,19 +373,15 @@ def locate_uwb(
     again = np.flatnonzero(~(whole & los_only & ~nlos.any(axis=1)))
     solution = full
     if again.size:
-        heights = np.broadcast_to(np.asarray(tag_height_m, dtype=float), (n,))[again]
-        spreads = None if tag_height_sigma_m is None else np.broadcast_to(
-            np.asarray(tag_height_sigma_m, dtype=float), (n,))[again]
         solution = full.where(again, solve_ranges(
-            anchors, solve_with[again], weights=weights[again], tag_height_m=heights, dimension=dimension,
-            range_sigma_m=range_sigma_m, loss=loss, tag_height_sigma_m=spreads,
+            anchors, solve_with[again], weights=weights[again], tag_height_m=height[again], dimension=dimension,
+            range_sigma_m=range_sigma_m, loss=loss, tag_height_sigma_m=None if spread is None else spread[again],
         ))
     if consensus.inconsistent.any():
         status = solution.status.copy()
         status[consensus.inconsistent] = SolveStatus.INCONSISTENT_RANGES
         solution = replace(solution, status=status)
-    mirror = check_mirror(anchors, solve_with, weights, solution,
-                          tag_height_m=np.broadcast_to(np.asarray(tag_height_m, dtype=float), (n,)),
+    mirror = check_mirror(anchors, solve_with, weights, solution, tag_height_m=height,
                           range_sigma_m=range_sigma_m, loss=loss, tag_height_sigma_m=tag_height_sigma_m)
     return UwbFix(
         solution=mirror.solution, used_mask=weights > 0, nlos_mask=nlos | wild,

@@ -46,7 +46,7 @@ from app.estimation.methods import ESTIMATORS, METHODS, NLOS_CLASSIFIERS, build
 from app.estimation.nlos import DEFAULT_POWER_THRESHOLD_DB, nlos_from_power
 from app.estimation.nlos_calibration import PowerThresholdCalibration, SiteDiagnosticsClassifier, SiteScaleCalibration
 from app.estimation.ranging_noise import RangingNoise, fix_residuals
-from app.estimation.tracking import PositionTracker, TrackerSettings, height_step
+from app.estimation.tracking import HEIGHT_WALK_M2_PER_S, PositionTracker, TrackerSettings, height_step
 from app.locating.reports import Fix, Report, UwbReport, WifiScanReport, ZoneEvent
 from app.locating.site_model import FloorModel, SiteModel
 
@@ -223,11 +223,10 @@ class _Rows:
         self.los_count = np.zeros(n, dtype=np.int64)
         # The ranging sigma each UWB report was located with (NaN: the setting's).
         self.range_sigma_m = np.full(n, np.nan)
+        # The tag height each UWB report was located with (its round's, see _ranging).
+        self.prior_z_m = np.full(n, np.nan)
         self.quality: dict[str, np.ndarray] = {}
         self.online: list[OnlineFingerprint] = []
-        # (rows, their height sigmas, given) of each UWB floor batch: its fixes' z feed the
-        # tags' tracked heights once the batch's tag states are known (_track_heights).
-        self.heights_to_track: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
     def fail(self, rows, reason: str) -> None:
         self.ok[rows] = False
@@ -262,6 +261,35 @@ class _Rows:
         self.los_count[good] = est.los_count[ok]
         for key, values in est.quality.items():
             self.column(key, object if values.dtype == object else float)[good] = values[ok]
+
+
+def _height_rounds(batch: list, given: np.ndarray, default_var_m2: float) -> np.ndarray:
+    """(n,) int: the round each report is located in (``MethodEngine._rounds``).
+
+    A report that gives no height takes its tag's tracked height as the prior while that is
+    surer than the default (variance below ``default_var_m2``); the tracked variance grows by
+    ``HEIGHT_WALK_M2_PER_S`` a second, so once that growth since the tag's previous report
+    alone reaches the default's, no fix of that report can make the prior: the report needs
+    no new round. Otherwise it waits for the round after its tag's previous report. Reports
+    that give a height, and a tag's first report, are in round 0. A tag's rounds never
+    decrease along its reports, so its fixes feed its height in report order."""
+    out = np.zeros(len(batch), dtype=np.int64)
+    if default_var_m2 <= 0.0:
+        return out
+    last: dict[str, tuple[float, int]] = {}
+    for k in np.flatnonzero(~given).tolist():
+        report = batch[k]
+        t_s = report.timestamp_s
+        previous = last.get(report.tag_id)
+        r = 0
+        if previous is not None:
+            t_prev, r = previous
+            # height_step's growth since the previous report, a lower bound of the prior's variance
+            if not (t_s >= t_prev and HEIGHT_WALK_M2_PER_S * (t_s - t_prev) >= default_var_m2):
+                r += 1
+        out[k] = r
+        last[report.tag_id] = (t_s, r)
+    return out
 
 
 _ID_TUPLES: dict[tuple, dict[int, tuple]] = {}
@@ -311,8 +339,6 @@ class _TagState:
     # seed 001's SVM classifies when a report does not carry its own ``samples_m``.
     ranges: dict[str, deque] = field(default_factory=dict)
     tracks: set = field(default_factory=set)
-    # The tag's height as its 3D fixes tell it (tags that give none): (z_m, var_m2, t_s).
-    height: tuple | None = None
 
 
 class Engine:
@@ -414,6 +440,9 @@ class MethodEngine:
         self.spec = METHODS[self.settings.method]
         self._params = self.settings.estimator_settings()
         self._tags: OrderedDict[str, _TagState] = OrderedDict()
+        # Each tag's height as its 3D fixes tell it (tags that give none): (z_m, var_m2, t_s),
+        # dropped with the tag's state.
+        self._tag_heights: dict[str, tuple[float, float, float]] = {}
         self._trackers: dict[str, PositionTracker] = {}
         # Survey-free estimators per (site, version, floor, name): cheap, built on first use.
         self._plain: dict[tuple, object] = {}
@@ -462,7 +491,6 @@ class MethodEngine:
             self._scans(model, reports, index[~is_uwb], rows)
         states: list[_TagState] = []
         paired = self._pair(reports, times, rows, states)
-        self._track_heights(reports, states, rows)
         if self.spec.combine == "fuse":
             self._fuse(paired, rows)
         elif self.spec.combine == "select":
@@ -527,7 +555,11 @@ class MethodEngine:
             floor_of = np.where(votes.max(axis=1) > 0, np.argmax(votes[:, layout.vote_order], axis=1), -1)
             floor_of = np.where(floor_of >= 0, layout.vote_order[np.maximum(floor_of, 0)], -1)
         rows.fail(index[floor_of < 0], "no_anchor_on_floor")
-        heights, height_sigmas, given = self._heights(model, batch, sigmas=True)
+        heights, given = self._given_heights(model, batch)
+        occurrence = _height_rounds(batch, given, self.settings.default_tag_height_sigma_m ** 2)
+        height_sigmas = self._height_sigmas(given)
+        # A tag's later reports in the batch read its tracked height in their round (_rounds).
+        self._reread_heights(batch, np.flatnonzero(~given & (occurrence == 0)), heights, height_sigmas)
         trained = self._trained[model.site_id]
         svm = trained.window_svm if trained is not None else None
         use_windows = self.settings.nlos_classifier == "window_svm" and svm is not None
@@ -562,18 +594,57 @@ class MethodEngine:
                     # exact fixes.
                     sigma = self.settings.range_sigma_m
                 seg = slice(start, start + count)
-                inputs = RangeBatch(r_f[seg], rx_f[seg], fp_f[seg], heights[local][seg], p_window[seg], sigma,
-                                    height_sigmas[local][seg])
-                est, screened = self._chain(model, floor_id, inputs, raw_ranges=raw_f[seg])
+                inputs = RangeBatch(r_f[seg], rx_f[seg], fp_f[seg], heights[local[seg]], p_window[seg], sigma,
+                                    height_sigmas[local[seg]])
+                est, screened = self._rounds(model, floor, batch, local[seg], index[local[seg]], inputs,
+                                             raw_f[seg], heights, height_sigmas, given, occurrence, rows)
                 rows.range_sigma_m[index[local][seg]] = np.nan if sigma is None else sigma
-                rows.put(index[local][seg], est, floor=floor_id, column_ids=floor.anchor_ids,
-                         heights=heights[local][seg])
                 if noise is not None:
+                    inputs = replace(inputs, tag_height_m=heights[local[seg]],
+                                     tag_height_sigma_m=height_sigmas[local[seg]])
                     self._feed_noise(noise, floor, inputs, est, screened, power_nlos[seg])
                 start += count
             if self._online_updates(model):
                 self._online(model, floor, index[local], raw_f, heights[local], rows)
-        rows.heights_to_track.append((index, height_sigmas, given))
+
+    def _rounds(self, model: SiteModel, floor: FloorModel, batch: list, members: np.ndarray, rows_of: np.ndarray,
+                inputs: RangeBatch, raw_ranges: np.ndarray, heights: np.ndarray, height_sigmas: np.ndarray,
+                given: np.ndarray, occurrence: np.ndarray, rows: _Rows) -> tuple[Estimate, np.ndarray]:
+        """One noise segment located in rounds by tag occurrence, so that a tag's report sees
+        the height its earlier reports' 3D fixes gave (as it would, located one per call).
+
+        ``members``: the segment's positions in ``batch`` (report order), ``rows_of`` their
+        rows; ``inputs`` the segment's arrays. ``occurrence`` gives each report's round
+        (:func:`_height_rounds`): a report whose prior its tag's earlier reports in the batch
+        may change waits for the round after theirs; before round r > 0, its reports'
+        tracked heights are read again. Each
+        round's fixes feed the tags' heights (:meth:`_feed_heights`). ``heights`` and
+        ``height_sigmas`` (of the whole batch) are updated in place to what each report was
+        located with. A batch where every tag appears once is one round."""
+        occ = occurrence[members]
+        est = screened = None
+        for r in range(int(occ.max()) + 1 if occ.size else 0):
+            pick = np.flatnonzero(occ == r)
+            if not pick.size:
+                continue
+            if r:
+                self._reread_heights(batch, members[pick], heights, height_sigmas)
+            h, hs = heights[members[pick]], height_sigmas[members[pick]]
+            whole = pick.size == members.size
+            part_inputs = replace(inputs if whole else inputs.take(pick), tag_height_m=h, tag_height_sigma_m=hs)
+            part, part_screened = self._chain(model, floor.id, part_inputs,
+                                              raw_ranges=raw_ranges if whole else raw_ranges[pick])
+            rows.put(rows_of[pick], part, floor=floor.id, column_ids=floor.anchor_ids, heights=h)
+            rows.prior_z_m[rows_of[pick]] = h
+            self._feed_heights(batch, members[pick], rows_of[pick], hs, given, rows)
+            if whole:
+                return part, part_screened
+            if est is None:
+                est = Estimate.failed(members.size, inputs.ranges_m.shape[1], SolveStatus.TOO_FEW_RANGES)
+                screened = np.zeros(members.size, dtype=bool)
+            est = est.where(pick, part)
+            screened[pick] = part_screened
+        return est, screened
 
     def _adaptive_screen(self, model: SiteModel, floor: FloorModel, rx_dbm, fp_dbm):
         """``(is_nlos, p_nlos)`` of one floor batch by the floor's own rx - fp threshold,
@@ -697,14 +768,22 @@ class MethodEngine:
     def _heights(self, model: SiteModel, batch: list, *, sigmas: bool = False):
         """(n,) each report's tag height: the report's own (CONTRACT §3: an altimeter's), else
         the deployment's for the tag, else the tag's tracked height (its recent 3D fixes,
-        ``_track_heights``) while that is surer than the default, else
+        :meth:`_feed_heights`) while that is surer than the default, else
         LOCUS_DEFAULT_TAG_HEIGHT_M. With ``sigmas``: (heights, their 1-sigmas, given), the
         sigma LOCUS_TAG_HEIGHT_SIGMA_M for a given height, the tracked one's own, or
         LOCUS_DEFAULT_TAG_HEIGHT_SIGMA_M; ``given`` (n,) bool marks the given heights."""
-        default = self.settings.default_tag_height_m
-        n = len(batch)
-        heights = np.full(n, default)
-        given = np.zeros(n, dtype=bool)
+        heights, given = self._given_heights(model, batch)
+        if not sigmas:
+            return heights
+        spread = self._height_sigmas(given)
+        self._reread_heights(batch, np.flatnonzero(~given), heights, spread)
+        return heights, spread, given
+
+    def _given_heights(self, model: SiteModel, batch: list) -> tuple[np.ndarray, np.ndarray]:
+        """(heights, given): each report's own height, else the deployment's for its tag,
+        else LOCUS_DEFAULT_TAG_HEIGHT_M (``given`` False)."""
+        heights = np.full(len(batch), self.settings.default_tag_height_m)
+        given = np.zeros(len(batch), dtype=bool)
         declared = model.tag_heights_m
         for k, report in enumerate(batch):
             own = getattr(report, "height_m", None)  # WiFi scans carry none
@@ -712,42 +791,53 @@ class MethodEngine:
                 own = declared.get(report.tag_id) if declared else None
             if own is not None:
                 heights[k], given[k] = own, True
-        if not sigmas:
-            return heights
-        spread = np.where(given, self.settings.tag_height_sigma_m, self.settings.default_tag_height_sigma_m)
-        default_var = self.settings.default_tag_height_sigma_m ** 2
-        tags = self._tags
-        for k in np.flatnonzero(~given).tolist():
-            state = tags.get(batch[k].tag_id)
-            if state is None or state.height is None:
-                continue
-            z, var, t = state.height
-            z, var = height_step(z, var, batch[k].timestamp_s - t)
-            if var < default_var:
-                heights[k], spread[k] = z, var**0.5
-        return heights, spread, given
+        return heights, given
 
-    def _track_heights(self, reports: Sequence[Report], states: list, rows: _Rows) -> None:
-        """The heights of tags that give none, from their 3D fixes (those whose z sigma beats
-        the prior's): one scalar Kalman step per fix (``tracking.height_step``), in report
-        order; ``states`` are the reports' tag states (``_pair``)."""
+    def _height_sigmas(self, given: np.ndarray) -> np.ndarray:
+        return np.where(given, self.settings.tag_height_sigma_m, self.settings.default_tag_height_sigma_m)
+
+    def _reread_heights(self, batch: list, which: np.ndarray, heights: np.ndarray, spread: np.ndarray) -> None:
+        """The tracked heights of the reports ``which`` (positions in ``batch``, none of them
+        giving a height) written into ``heights`` / ``spread``: the tag's tracked height
+        carried to the report's time, while it is surer than the default."""
+        tracked = self._tag_heights
+        if not tracked or not which.size:
+            return
+        default_var = self.settings.default_tag_height_sigma_m ** 2
+        for k in which.tolist():
+            report = batch[k]
+            height = tracked.get(report.tag_id)
+            if height is None:
+                continue
+            z, var, t = height
+            var += HEIGHT_WALK_M2_PER_S * max(report.timestamp_s - t, 0.0)  # height_step's prediction
+            if var < default_var:
+                heights[k] = z
+                spread[k] = var**0.5
+
+    def _feed_heights(self, batch: list, members: np.ndarray, index: np.ndarray, height_sigmas: np.ndarray,
+                      given: np.ndarray, rows: _Rows) -> None:
+        """The heights of tags that give none, from the 3D fixes of one round (those whose z
+        sigma beats the prior's): one scalar Kalman step per fix (``tracking.height_step``), in
+        report order. ``members``: the round's positions in ``batch`` (ascending); ``index``
+        their rows."""
         z_sigma = rows.quality.get("z_sigma_m")
         if z_sigma is None:
             return
-        for index, height_sigmas, given in rows.heights_to_track:
-            zs = z_sigma[index].astype(float)
-            seen = index[np.flatnonzero(~given & rows.ok[index] & np.isfinite(zs) & (zs < height_sigmas))]
-            for i, z_obs, s in zip(seen.tolist(), rows.z[seen].tolist(), z_sigma[seen].astype(float).tolist()):
-                state = states[i]
-                t_s = reports[i].timestamp_s
-                if state.height is None:
-                    state.height = (z_obs, s * s, t_s)
-                    continue
-                z, var, t = state.height
-                if t_s < t:
-                    continue
-                z, var = height_step(z, var, t_s - t, z_obs, s * s)
-                state.height = (z, var, t_s)
+        zs = z_sigma[index].astype(float)
+        with np.errstate(invalid="ignore"):
+            seen = np.flatnonzero(~given[members] & rows.ok[index] & np.isfinite(zs) & (zs < height_sigmas))
+        tracked = self._tag_heights
+        for k, z_obs, s in zip(members[seen].tolist(), rows.z[index[seen]].tolist(), zs[seen].tolist()):
+            report = batch[k]
+            t_s = report.timestamp_s
+            height = tracked.get(report.tag_id)
+            if height is None:
+                tracked[report.tag_id] = (z_obs, s * s, t_s)
+                continue
+            z, var, t = height
+            if t_s >= t:
+                tracked[report.tag_id] = (*height_step(z, var, t_s - t, z_obs, s * s), t_s)
 
     def _chain(self, model: SiteModel, floor_id: str, inputs: RangeBatch, *,
                raw_ranges: np.ndarray) -> tuple[Estimate, np.ndarray]:
@@ -946,8 +1036,9 @@ class MethodEngine:
         if range_items:
             anchors[is_range] = [model.floors[w[0]].anchor_positions_m[w[1]] for _, _, w in range_items]
             distances[is_range] = [r.distance_m for _, r, _ in range_items]
-            # The report's, the tag's, its tracked 3D height or the default (as fixes take them).
-            heights[is_range] = self._heights(model, [reports[i] for i, _, _ in range_items], sigmas=True)[0]
+            # The height the report was located with: its own, the tag's, the tag's tracked 3D
+            # height at that report (its round, _rounds) or the default.
+            heights[is_range] = rows.prior_z_m[[i for i, _, _ in range_items]]
         tracker = self._trackers.get(model.site_id)
         if tracker is None:
             tracker = self._trackers[model.site_id] = PositionTracker(self.settings.tracker)
@@ -1122,6 +1213,7 @@ class MethodEngine:
             self._drop(tag_id)
 
     def _drop(self, tag_id: str) -> None:
+        self._tag_heights.pop(tag_id, None)
         state = self._tags.pop(tag_id, None)
         if state is None:
             return

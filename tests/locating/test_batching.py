@@ -91,6 +91,32 @@ def test_the_same_lines_give_the_same_fixes_in_any_batch_size(flat, method):
         assert all(same_quality(f, g) for f, g in zip(fixes, one)), batch
 
 
+@pytest.mark.parametrize("method", ["uwb", "auto"])
+def test_tracked_heights_do_not_depend_on_the_batch(method):
+    """Tags that give no height, under anchors that observe z: each report's prior height is
+    its tag's tracked height after the tag's earlier reports, however many of them share its
+    batch (they used to start from the height before the batch: up to 34 cm apart in z)."""
+    doc = scenarios.height_hall(anchor_z_m=(0.5, 2.8))
+    lines = scenarios.flying_lines(doc, rng=np.random.default_rng(8), n_points=400, z_range_m=(0.8, 1.4), dt_s=0.05)
+    for k, line in enumerate(lines):
+        line["tag_id"] = f"drone-{k % 3}"
+        if k % 5 == 4:
+            line["ranges"] = line["ranges"][:2]  # a range-only update, at the tag's tracked height
+    settings = Settings(database_url="sqlite://")
+    _doc, model = build_site(doc, [], settings=settings, method=method)
+    reports = [_parse_test_line(i, line, model, settings) for i, line in enumerate(lines)]
+    one, reasons = replay(model, reports, 1, method)
+    fixed = [f for f in one if f is not None and f.method != "uwb_ekf"]
+    three_d = [f for f in fixed if "z_sigma_m" in f.quality and f.quality["z_sigma_m"] < 0.3]
+    assert len(three_d) > 0.5 * len(fixed) > 100  # 3D fixes: the tags' heights are tracked
+    if method == "auto":
+        assert sum(f is not None and f.method == "uwb_ekf" for f in one) > 20
+    for batch in (7, 64, 400):
+        fixes, batch_reasons = replay(model, reports, batch, method)
+        assert batch_reasons == reasons, batch
+        assert [comparable(f) for f in fixes] == [comparable(f) for f in one], batch
+
+
 def test_a_fix_before_a_range_in_one_batch_is_not_out_of_order():
     """The issue's case: a fix at t=1 and a single range at t=2 in one batch. The tracker
     takes the fix first; it used to see the range first and gate the fix as stale."""

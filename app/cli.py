@@ -56,13 +56,21 @@ def cmd_serve(args: argparse.Namespace) -> int:
     print(f"Locus on http://{settings.host}:{settings.port}/  (database: {_safe_url(settings.database_url)})", flush=True)
     uvicorn.run(
         "app.main:create_app", factory=True, host=settings.host, port=settings.port,
-        workers=settings.workers, log_level=settings.log_level, ws="websockets-sansio", ws_max_size=WS_MAX_BYTES,
+        workers=settings.workers, log_level=settings.log_level, **websocket_options(settings),
     )
     return 0
 
 
 # Clients send the websocket little (an auth message, pings): a megabyte frame is an attack.
 WS_MAX_BYTES = 64 * 1024
+
+
+def websocket_options(settings) -> dict:
+    """uvicorn's websocket settings. Compression is off unless asked for: the same frame is
+    compressed again for every client (permessage-deflate keeps a context per connection),
+    which with 100 dashboards cost more CPU than locating the fixes."""
+    return {"ws": "websockets-sansio", "ws_max_size": WS_MAX_BYTES,
+            "ws_per_message_deflate": settings.stream_compression}
 
 
 def cmd_locate(args: argparse.Namespace) -> int:
@@ -153,7 +161,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     _seed(args, doc, demo_survey_lines(np.random.default_rng(7)))
     url = f"http://{settings.host}:{settings.port}"
     server = uvicorn.Server(uvicorn.Config(create_app(settings), host=settings.host, port=settings.port,
-                                           log_level="warning", ws="websockets-sansio", ws_max_size=WS_MAX_BYTES))
+                                           log_level="warning", **websocket_options(settings)))
     stop = threading.Event()
 
     def simulate() -> None:

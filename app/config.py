@@ -134,6 +134,12 @@ class Settings(BaseSettings):
         default=5000, ge=1, description="Fixes waiting for a slow websocket client before they coalesce to the newest per tag."
     )
     stream_max_fixes_per_frame: int = Field(default=500, ge=1, description="Most fixes in one websocket frame.")
+    stream_compression: bool = Field(
+        default=False,
+        description="Compress websocket frames (permessage-deflate, when the client offers it): about 5x less "
+                    "traffic, but every frame is compressed once per client, which with many clients costs more "
+                    "CPU than locating; for clients on slow links.",
+    )
     zone_margin_m: float = Field(
         default=0.3, ge=0.0, le=50.0,
         description="Zone events: a tag leaves a zone only once it is this far past the zone's edge (hysteresis), "

@@ -7,8 +7,11 @@ run, per database:
   reached the websocket;
 - ``single``: one report per POST from 8 concurrent clients, reports/s likewise;
 - ``latency_ms``: measurement POST to its fix on a websocket, sampled while a steady
-  ``--rate`` reports/s flows from other tags (p50, p95, p99);
-- ``fanout``: the same latency with ``--fanout`` more websocket clients subscribed;
+  ``--rate`` reports/s flows from other tags (p50, p95, p99); the flow comes from a process of
+  its own, so the probe's timing never waits for the load generator's interpreter (gateways
+  are other machines);
+- ``fanout``: the same latency with ``--fanout`` more websocket clients subscribed that never
+  read (raw sockets from the load process: a stalled dashboard);
 - ``rss_mb``: the server's resident memory at start and end;
 - ``health_requests_per_s``: the HTTP floor, GET /api/v1/health from the same 8 clients, so the
   single-report figure reads as a ratio against what the server does for an empty request;
@@ -100,6 +103,7 @@ class FixCounter:
         self.ws.recv(timeout=5)  # the hello frame
         self.count = 0
         self.seen: dict[str, float] = {}
+        self.waiting: dict[str, threading.Event] = {}
         self.lock = threading.Lock()
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._read, daemon=True)
@@ -118,7 +122,20 @@ class FixCounter:
                 with self.lock:
                     self.count += len(frame["positions"]) + frame.get("superseded_fixes", 0)
                     for fix in frame["positions"]:
-                        self.seen[f"{fix['tag_id']}@{fix['timestamp']}"] = now
+                        key = f"{fix['tag_id']}@{fix['timestamp']}"
+                        self.seen[key] = now
+                        if key in self.waiting:
+                            self.waiting.pop(key).set()
+
+    def expect(self, key: str) -> threading.Event:
+        """An event set when the fix ``tag_id@timestamp`` arrives (at once if it has)."""
+        arrived = threading.Event()
+        with self.lock:
+            if key in self.seen:
+                arrived.set()
+            else:
+                self.waiting[key] = arrived
+        return arrived
 
     def wait_for(self, total: int, timeout_s: float = 300.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -163,43 +180,85 @@ def throughput(server: BenchServer, doc: dict, site: str, counter: FixCounter, *
             round(1000 * (cpu_s(server.pid) - cpu_before) / max(done, 1), 3))
 
 
-def latency(server: BenchServer, doc: dict, site: str, counter: FixCounter, *, rate: float, seconds: float,
-            t0: float) -> dict:
-    """p50/p95/p99 of POST -> fix on the websocket for probe reports, while ``rate`` reports/s
-    of background traffic flow in 20-report bodies."""
-    stop = threading.Event()
+def _background_flow(base_url: str, headers: dict, doc: dict, site: str, rate: float, t0: float,
+                     ws_url: str, idle_readers: int, ready, stop) -> None:
+    """The load of a latency phase, in a process of its own (as gateways and dashboards are
+    other machines, their work never shares the probe's interpreter): ``rate`` reports/s in
+    20-report bodies from 50 tags, and ``idle_readers`` websocket clients that subscribe to the
+    site and never read (they never ping either: a ping they cannot answer would only end them
+    early). The websockets library reads 16 frames ahead for each and then stops, so the
+    server's buffers for them fill as a stalled dashboard's would."""
+    import socket
+    import struct
+
+    idle = [_idle_reader(ws_url) for _ in range(idle_readers)]
+    ready.set()
     per_body = 20
+    with httpx.Client(base_url=base_url, headers=headers, timeout=60) as c:
+        j, next_at = 0, time.perf_counter()
+        while not stop.is_set():
+            body = [uwb_report(doc, f"{site}-bg{(j + k) % 50}", 1 + ((j + k) % 80) / 10, 2.0,
+                               timestamp=t0 + (j + k) * 0.001) for k in range(per_body)]
+            c.post("/api/v1/measurements/uwb", json=body)
+            j += per_body
+            next_at += per_body / rate
+            time.sleep(max(0.0, next_at - time.perf_counter()))
+    for sock in idle:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+        sock.close()
 
-    def background():
-        with httpx.Client(base_url=server.base_url, headers=server.headers, timeout=60) as c:
-            j, next_at = 0, time.perf_counter()
-            while not stop.is_set():
-                body = [uwb_report(doc, f"{site}-bg{(j + k) % 50}", 1 + ((j + k) % 80) / 10, 2.0,
-                                   timestamp=t0 + (j + k) * 0.001) for k in range(per_body)]
-                c.post("/api/v1/measurements/uwb", json=body)
-                j += per_body
-                next_at += per_body / rate
-                time.sleep(max(0.0, next_at - time.perf_counter()))
 
-    flow = threading.Thread(target=background, daemon=True)
+def _idle_reader(ws_url: str):
+    """A websocket that completes its handshake and then never reads: a raw socket, so no
+    library thread drains it behind the bench's back."""
+    import base64
+    import socket
+    from urllib.parse import urlsplit
+
+    url = urlsplit(ws_url)
+    sock = socket.create_connection((url.hostname, url.port), timeout=10)
+    key = base64.b64encode(os.urandom(16)).decode()
+    sock.sendall((f"GET {url.path}?{url.query} HTTP/1.1\r\nHost: {url.hostname}:{url.port}\r\n"
+                  f"Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+                  "Sec-WebSocket-Version: 13\r\n\r\n").encode())
+    answer = b""
+    while b"\r\n\r\n" not in answer:
+        answer += sock.recv(4096)
+    if not answer.startswith(b"HTTP/1.1 101"):
+        raise RuntimeError(f"websocket refused: {answer[:80]!r}")
+    return sock
+
+
+def latency(server: BenchServer, doc: dict, site: str, counter: FixCounter, *, rate: float, seconds: float,
+            t0: float, idle_readers: int = 0) -> dict:
+    """p50/p95/p99 of POST -> fix on the websocket for probe reports, while ``rate`` reports/s
+    of background traffic flow (and ``idle_readers`` stalled clients wait) from another
+    process."""
+    import multiprocessing
+
+    spawn = multiprocessing.get_context("spawn")
+    ready, stop = spawn.Event(), spawn.Event()
+    ws_url = f"ws://127.0.0.1:{server.port}/api/v1/stream?site_id={site}&token={server.key}"
+    flow = spawn.Process(target=_background_flow, args=(server.base_url, server.headers, doc, site, rate, t0, ws_url,
+                                                        idle_readers, ready, stop), daemon=True)
     flow.start()
+    if not ready.wait(60):
+        raise RuntimeError("the background load did not start")
     samples = []
     with httpx.Client(base_url=server.base_url, headers=server.headers, timeout=60) as c:
         deadline = time.perf_counter() + seconds
         i = 0
         while time.perf_counter() < deadline:
             ts = t0 + 10_000 + i
-            key = f"{site}-probe@{ts}"
+            arrived = counter.expect(f"{site}-probe@{ts}")
             started = time.perf_counter()
             c.post("/api/v1/measurements/uwb", json=uwb_report(doc, f"{site}-probe", 3.0 + i % 4, 4.0, timestamp=ts))
-            while key not in counter.seen and time.perf_counter() - started < 5:
-                time.sleep(0.0005)
-            if key in counter.seen:
-                samples.append((counter.seen[key] - started) * 1000)
+            if arrived.wait(5):
+                samples.append((counter.seen[f"{site}-probe@{ts}"] - started) * 1000)
             i += 1
             time.sleep(0.02)
     stop.set()
-    flow.join(timeout=10)
+    flow.join(timeout=30)
     ms = np.array(samples)
     return {"p50": round(float(np.percentile(ms, 50)), 2), "p95": round(float(np.percentile(ms, 95)), 2),
             "p99": round(float(np.percentile(ms, 99)), 2), "samples": int(ms.size), "at_reports_per_s": rate}
@@ -241,17 +300,8 @@ def one_database(database_url: str | None, args) -> dict:
         out["server_cpu_ms"] = {"per_batched_report": batched_cpu, "per_single_report": single_cpu,
                                 "per_health_request": health_cpu}
         out["latency_ms"] = latency(server, doc, site, counter, rate=args.rate, seconds=args.seconds, t0=200_000.0)
-        # Idle readers: never read, never ping (a ping they cannot answer would only end them early).
-        idle = [connect(ws_url, max_size=None, legacy=True, ping_interval=None, close_timeout=1)
-                for _ in range(args.fanout)]
-        try:
-            fanned = latency(server, doc, site, counter, rate=args.rate, seconds=args.seconds, t0=400_000.0)
-        finally:
-            for ws in idle:
-                try:
-                    ws.close()
-                except Exception:  # a client the server gave up on (keepalive) is closed already
-                    pass
+        fanned = latency(server, doc, site, counter, rate=args.rate, seconds=args.seconds, t0=400_000.0,
+                         idle_readers=args.fanout)
         out["fanout"] = {"clients": args.fanout, "p50_ms": fanned["p50"], "p99_ms": fanned["p99"]}
         out["rss_mb"] = {"start": start_rss, "end": rss_mb(server.pid)}
         counter.close()

@@ -111,15 +111,16 @@ def start_server(database_url: str, *, auth: str = "on", **settings):
     with an admin key (``LiveServer.admin_key``)."""
     import uvicorn
 
-    from app.cli import WS_MAX_BYTES
+    from app.cli import websocket_options
     from app.config import Settings
     from app.main import create_app
 
     port = free_port()
     admin_key = make_key(database_url, scope="admin") if auth == "on" else None
-    app = create_app(Settings(database_url=database_url, port=port, auth=auth, **settings))
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", ws="websockets-sansio",
-                                           ws_max_size=WS_MAX_BYTES))
+    app_settings = Settings(database_url=database_url, port=port, auth=auth, **settings)
+    app = create_app(app_settings)
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning",
+                                           **websocket_options(app_settings)))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
     base_url = f"http://127.0.0.1:{port}"

@@ -133,3 +133,20 @@ def test_installations_sharing_a_redis_keep_to_their_own_namespace(postgres_sche
         for server, thread, _ in (ours, theirs):
             server.should_exit = True
             thread.join(timeout=10)
+
+
+@pytest.mark.parametrize("compression", [False, True])
+def test_frames_are_compressed_only_when_asked(database_url, compression):
+    """permessage-deflate compresses every frame once per client: off unless
+    LOCUS_STREAM_COMPRESSION asks for it (the client below offers it either way)."""
+    server, thread, live = start_server(database_url, **({"stream_compression": True} if compression else {}))
+    try:
+        with connect(f"{live.ws_url}/api/v1/stream?token={live.admin_key}") as ws:
+            assert json.loads(ws.recv(timeout=5))["type"] == "hello"
+            offered = ws.request.headers.get("Sec-WebSocket-Extensions") or ""
+            accepted = ws.response.headers.get("Sec-WebSocket-Extensions") or ""
+        assert "permessage-deflate" in offered
+        assert ("permessage-deflate" in accepted) is compression
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)

@@ -273,23 +273,25 @@ def _height_rounds(batch: list, given: np.ndarray, default_var_m2: float) -> np.
     no new round. Otherwise it waits for the round after its tag's previous report. Reports
     that give a height, and a tag's first report, are in round 0. A tag's rounds never
     decrease along its reports, so its fixes feed its height in report order."""
-    out = np.zeros(len(batch), dtype=np.int64)
     if default_var_m2 <= 0.0:
-        return out
+        return np.zeros(len(batch), dtype=np.int64)
+    rounds = [0] * len(batch)
+    q = HEIGHT_WALK_M2_PER_S
     last: dict[str, tuple[float, int]] = {}
+    get = last.get
     for k in np.flatnonzero(~given).tolist():
         report = batch[k]
-        t_s = report.timestamp_s
-        previous = last.get(report.tag_id)
+        tag_id, t_s = report.tag_id, report.timestamp_s
+        previous = get(tag_id)
         r = 0
         if previous is not None:
             t_prev, r = previous
             # height_step's growth since the previous report, a lower bound of the prior's variance
-            if not (t_s >= t_prev and HEIGHT_WALK_M2_PER_S * (t_s - t_prev) >= default_var_m2):
+            if not (t_s >= t_prev and q * (t_s - t_prev) >= default_var_m2):
                 r += 1
-        out[k] = r
-        last[report.tag_id] = (t_s, r)
-    return out
+            rounds[k] = r
+        last[tag_id] = (t_s, r)
+    return np.array(rounds, dtype=np.int64)
 
 
 _ID_TUPLES: dict[tuple, dict[int, tuple]] = {}
@@ -804,16 +806,23 @@ class MethodEngine:
         if not tracked or not which.size:
             return
         default_var = self.settings.default_tag_height_sigma_m ** 2
+        q, get = HEIGHT_WALK_M2_PER_S, tracked.get
+        rows, zs, sigmas = [], [], []
         for k in which.tolist():
             report = batch[k]
-            height = tracked.get(report.tag_id)
+            height = get(report.tag_id)
             if height is None:
                 continue
             z, var, t = height
-            var += HEIGHT_WALK_M2_PER_S * max(report.timestamp_s - t, 0.0)  # height_step's prediction
+            dt = report.timestamp_s - t
+            var += q * (dt if dt > 0.0 else 0.0)  # height_step's prediction
             if var < default_var:
-                heights[k] = z
-                spread[k] = var**0.5
+                rows.append(k)
+                zs.append(z)
+                sigmas.append(var**0.5)
+        if rows:
+            heights[rows] = zs
+            spread[rows] = sigmas
 
     def _feed_heights(self, batch: list, members: np.ndarray, index: np.ndarray, height_sigmas: np.ndarray,
                       given: np.ndarray, rows: _Rows) -> None:
@@ -828,16 +837,23 @@ class MethodEngine:
         with np.errstate(invalid="ignore"):
             seen = np.flatnonzero(~given[members] & rows.ok[index] & np.isfinite(zs) & (zs < height_sigmas))
         tracked = self._tag_heights
+        q, get = HEIGHT_WALK_M2_PER_S, tracked.get
         for k, z_obs, s in zip(members[seen].tolist(), rows.z[index[seen]].tolist(), zs[seen].tolist()):
             report = batch[k]
-            t_s = report.timestamp_s
-            height = tracked.get(report.tag_id)
+            tag_id, t_s, r2 = report.tag_id, report.timestamp_s, s * s
+            height = get(tag_id)
             if height is None:
-                tracked[report.tag_id] = (z_obs, s * s, t_s)
+                tracked[tag_id] = (z_obs, r2, t_s)
                 continue
             z, var, t = height
             if t_s >= t:
-                tracked[report.tag_id] = (*height_step(z, var, t_s - t, z_obs, s * s), t_s)
+                # tracking.height_step with an observation, inline (the same operations)
+                P = var + q * (t_s - t)
+                if P != P or P == float("inf"):
+                    tracked[tag_id] = (z_obs, r2, t_s)
+                else:
+                    K = P / (P + r2)
+                    tracked[tag_id] = (z + K * (z_obs - z), (1.0 - K) * P, t_s)
 
     def _chain(self, model: SiteModel, floor_id: str, inputs: RangeBatch, *,
                raw_ranges: np.ndarray) -> tuple[Estimate, np.ndarray]:

@@ -178,6 +178,7 @@ class Services:
                 await self.locator.source.close()
         if self.broker is not None:
             await self.broker.close()
+        self.ingestion.close()
         self.writer.close()
         self.sites.close()
         await self.bus.close()

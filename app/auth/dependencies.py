@@ -32,26 +32,41 @@ async def principal_for(services, secret: str) -> Principal:
     return principal
 
 
+def bearer_token(request: Request) -> str | None:
+    """The key of ``Authorization: Bearer <key>`` (the scheme in any case), None without one
+    (as FastAPI's ``HTTPBearer`` reads it)."""
+    header = request.headers.get("authorization")
+    if not header:
+        return None
+    scheme, _, token = header.partition(" ")
+    return token if scheme.lower() == "bearer" and token else None
+
+
+async def authorize(request: Request, scope: str, secret: str | None) -> Principal:
+    """The caller's principal, refused unless it holds ``scope`` (and, on routes under
+    ``/sites/{site_id}``, works on that site); ``secret``: the request's bearer key."""
+    services = request.app.state.services
+    if services.settings.auth == "off":
+        return OPEN
+    if secret is None:
+        given = request.headers.get("authorization")
+        raise Unauthenticated("missing API key: send 'Authorization: Bearer <key>'" if not given else
+                              "the Authorization header must be 'Bearer <key>'")
+    principal = await principal_for(services, secret)
+    principal.require_scope(scope)
+    site_id = request.path_params.get("site_id")
+    if site_id is not None:
+        principal.require_site(site_id)
+    return principal
+
+
 def require(scope: str):
-    """A dependency: the caller's principal, refused unless it holds ``scope`` (and, on routes
-    under ``/sites/{site_id}``, works on that site)."""
+    """A dependency: :func:`authorize` for ``scope``."""
 
     async def _principal(
         request: Request, credentials: Annotated[HTTPAuthorizationCredentials | None, Security(bearer)]
     ) -> Principal:
-        services = request.app.state.services
-        if services.settings.auth == "off":
-            return OPEN
-        if credentials is None:
-            given = request.headers.get("authorization")
-            raise Unauthenticated("missing API key: send 'Authorization: Bearer <key>'" if not given else
-                                  "the Authorization header must be 'Bearer <key>'")
-        principal = await principal_for(services, credentials.credentials)
-        principal.require_scope(scope)
-        site_id = request.path_params.get("site_id")
-        if site_id is not None:
-            principal.require_site(site_id)
-        return principal
+        return await authorize(request, scope, None if credentials is None else credentials.credentials)
 
     _principal.__name__ = f"require_{scope}"
     return _principal

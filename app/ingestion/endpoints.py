@@ -4,12 +4,10 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
-from starlette.concurrency import run_in_threadpool
 
 from app import metrics
-from app.auth.dependencies import IngestKey
+from app.auth.dependencies import authorize, bearer_token
 from app.bodies import require_media_type
-from app.dependencies import ServicesDep
 from app.errors import LocusError
 from app.ingestion import service
 from app.ingestion.schemas import Accepted, UwbReportIn, WifiScanIn
@@ -19,7 +17,11 @@ router = APIRouter(prefix="/api/v1/measurements", tags=["ingestion"])
 ANSWERS = errors_for(400, 401, 403, 413, 415, 422, 503)
 
 
-async def _ingest(request: Request, services: ServicesDep, principal, model, kind: str) -> JSONResponse:
+async def _ingest(request: Request, model, kind: str) -> JSONResponse:
+    """The hot path, kept lean (FastAPI's dependency resolution cost more than the rest of a
+    one-report request): the key is checked as ``require("ingest")`` checks it, the body is
+    parsed and validated, and stored, on the ingestion threads."""
+    services = request.app.state.services
     settings = services.settings
     ingest = services.ingestion.uwb if kind == "uwb" else services.ingestion.wifi
 
@@ -28,10 +30,11 @@ async def _ingest(request: Request, services: ServicesDep, principal, model, kin
         items, many = service.parse_reports(body, model, max_reports=settings.max_reports_per_request)
         return ingest(items, many=many, principal=principal)
 
+    principal = await authorize(request, "ingest", bearer_token(request))
     try:
         require_media_type(request)
         body = await request.body()
-        result = await run_in_threadpool(store)  # committed: the reports are stored
+        result = await services.ingestion.run(store)  # committed: the reports are stored
     except LocusError as error:
         metrics.reports_refused.labels(kind, "http", metrics.refusal_reason(error.status)).inc()
         raise
@@ -39,20 +42,22 @@ async def _ingest(request: Request, services: ServicesDep, principal, model, kin
     if result.duplicates:
         metrics.reports_duplicate.labels(kind, "http").inc(result.duplicates)
     await services.dispatch(result.reports)
-    body = Accepted(accepted=result.accepted, duplicates=result.duplicates, ignored_aps=result.ignored_aps)
-    return JSONResponse(status_code=202, content=body.model_dump())
+    return JSONResponse(status_code=202, content={"accepted": result.accepted, "duplicates": result.duplicates,
+                                                  "ignored_aps": result.ignored_aps})
 
 
 @router.post("/uwb", status_code=202, response_model=Accepted, responses=ANSWERS,
              openapi_extra=body_of(UwbReportIn, array=True))
-async def post_uwb(request: Request, services: ServicesDep, principal: IngestKey):
+async def post_uwb(request: Request):
     """UWB ranging reports: ``ranges`` with optional diagnostics, or a FAUL ``distances_m``
-    vector. Stored before the 202; a repeated (gateway_id, seq) is accepted once."""
-    return await _ingest(request, services, principal, UwbReportIn, "uwb")
+    vector. Stored before the 202; a repeated (gateway_id, seq) is accepted once. Needs an
+    ``ingest`` key."""
+    return await _ingest(request, UwbReportIn, "uwb")
 
 
 @router.post("/wifi", status_code=202, response_model=Accepted, responses=ANSWERS,
              openapi_extra=body_of(WifiScanIn, array=True))
-async def post_wifi(request: Request, services: ServicesDep, principal: IngestKey):
-    """WiFi scans. APs the deployment does not list are ignored and counted in ``ignored_aps``."""
-    return await _ingest(request, services, principal, WifiScanIn, "wifi")
+async def post_wifi(request: Request):
+    """WiFi scans. APs the deployment does not list are ignored and counted in ``ignored_aps``.
+    Needs an ``ingest`` key."""
+    return await _ingest(request, WifiScanIn, "wifi")

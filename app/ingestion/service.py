@@ -11,11 +11,13 @@ located live.
 
 from __future__ import annotations
 
+import asyncio
+import contextvars
 import functools
-
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 from pydantic import BaseModel, TypeAdapter
@@ -296,6 +298,17 @@ class Ingestion:
         self.surveys = SurveyCapture(db)
         for table in ("uwb", "wifi"):
             writer.merging(f"reports:{table}", functools.partial(_store_reports, table))
+        # Requests wait here for their group commit; their own threads, so a burst of posts
+        # never holds up the locator's (the event loop's default executor).
+        self._executor = ThreadPoolExecutor(max_workers=32, thread_name_prefix="locus-ingest")
+
+    async def run(self, work: Callable[[], IngestResult]) -> IngestResult:
+        """``work`` on an ingestion thread, in the caller's context (its request id)."""
+        context = contextvars.copy_context()
+        return await asyncio.get_running_loop().run_in_executor(self._executor, context.run, work)
+
+    def close(self) -> None:
+        self._executor.shutdown(wait=False, cancel_futures=True)
 
     def _store(self, table: str, rows: list[dict], new_tags: dict[str, str]) -> list[int | None]:
         """Store the rows (and the fingerprints of tags that are surveying, in the same

@@ -11,7 +11,7 @@ a triple is admissible when its own three ranges agree at its fix within ``toler
 the admissible triple whose fix agrees with the most of the report's ranges (then the
 smallest sum of squared residuals) wins, and its agreeing ranges are refitted together
 and checked once more. A report none of whose triples is admissible admits no consistent
-subset and gets ``SolveStatus.INCONSISTENT_RANGES``.
+subset and gets ``STATUS.INCONSISTENT_RANGES``.
 
 Only reports that need it pay for the subsets: a report whose full fit converged with
 every residual within the tolerance is consistent as it is (its mask is all its ranges).
@@ -25,7 +25,7 @@ from itertools import combinations
 import numpy as np
 
 from app.estimation.checks import as_anchors, as_per_report, as_ranges, check_positive
-from app.estimation.contract import SolveStatus
+from app.estimation.contract import STATUS
 
 __all__ = ["GROSS_RANGE_ERROR_M", "Consensus", "consistent_ranges", "range_residuals"]
 
@@ -59,7 +59,7 @@ class Consensus:
     @property
     def status(self) -> np.ndarray:
         """(n,) int8: INCONSISTENT_RANGES where ``inconsistent``, else OK."""
-        return np.where(self.inconsistent, SolveStatus.INCONSISTENT_RANGES, SolveStatus.OK).astype(np.int8)
+        return np.where(self.inconsistent, STATUS.INCONSISTENT_RANGES, STATUS.OK).astype(np.int8)
 
 
 def range_residuals(anchor_positions_m: np.ndarray, ranges_m: np.ndarray, position_m: np.ndarray) -> np.ndarray:
@@ -150,8 +150,8 @@ def consistent_ranges(
         full = np.full((n, 3), np.nan)
         sol = fit(judged, valid[judged])
         converged = np.zeros(n, dtype=bool)
-        converged[judged] = sol.status == SolveStatus.OK
-        full[judged] = np.where(((sol.status == SolveStatus.OK) | (sol.status == SolveStatus.NOT_CONVERGED))[:, None],
+        converged[judged] = sol.status == STATUS.OK
+        full[judged] = np.where(((sol.status == STATUS.OK) | (sol.status == STATUS.NOT_CONVERGED))[:, None],
                                 sol.position_m, np.nan)
     else:
         full = np.asarray(position_m, dtype=float).reshape(n, 3).copy()
@@ -185,10 +185,10 @@ def consistent_ranges(
     sol = fit(pair_row, mask)
     res = np.abs(range_residuals(anchors, ranges[pair_row], sol.position_m))
     own_small = np.all(np.where(mask, res, 0.0) <= tol, axis=1)
-    own_ok = (sol.status == SolveStatus.OK) & own_small
+    own_ok = (sol.status == STATUS.OK) & own_small
     # A triple that did not converge but sits within the tolerance at its last iterate is a
     # poor geometry (slow, not wrong): it makes the report unjudgeable, not inconsistent.
-    slow = (sol.status == SolveStatus.NOT_CONVERGED) & own_small
+    slow = (sol.status == STATUS.NOT_CONVERGED) & own_small
     agree = valid[pair_row] & (res <= tol) & own_ok[:, None]
     # Each admissible triple's agreeing ranges refitted together and checked by their
     # deletion residuals (a range a little over the tolerance is absorbed by a fit that
@@ -198,7 +198,7 @@ def consistent_ranges(
         refit = fit(pair_row[grow], agree[grow], sol.position_m[grow])
         r_g = np.abs(range_residuals(anchors, ranges[pair_row[grow]], refit.position_m))
         r_g /= 1.0 - _leverage(anchors, refit.position_m, agree[grow])
-        holds = (refit.status == SolveStatus.OK) & np.all(np.where(agree[grow], r_g, 0.0) <= tol, axis=1)
+        holds = (refit.status == STATUS.OK) & np.all(np.where(agree[grow], r_g, 0.0) <= tol, axis=1)
         agree[grow[~holds]] = mask[grow[~holds]]
         res[grow[holds]] = np.abs(range_residuals(anchors, ranges[pair_row[grow[holds]]], refit.position_m[holds]))
     n_agree = agree.sum(axis=1)

@@ -19,6 +19,7 @@ columns); metres, dBm, seconds.
 from __future__ import annotations
 
 import enum
+from types import SimpleNamespace
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
@@ -41,6 +42,12 @@ class SolveStatus(enum.IntEnum):
     # Ranging: no subset of >= 3 of the report's ranges agrees on one position
     # (:mod:`app.estimation.consensus`): wild ranges, no fix from them.
     INCONSISTENT_RANGES = 6
+
+
+#: The statuses as plain ints, for array code: an array compared with an IntEnum member makes
+#: numpy look the member's array protocol up through Enum's ``__getattr__`` (5x an int's cost,
+#: dozens of times per solve).
+STATUS = SimpleNamespace(**{status.name: int(status) for status in SolveStatus})
 
 
 def get_params(estimator) -> dict:

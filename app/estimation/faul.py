@@ -44,8 +44,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from app.estimation.checks import as_anchors, as_per_report
-from app.estimation.contract import Estimate, RangeBatch, Survey
-from app.estimation.trilateration import RangeSolution, SolveStatus, _RangingMethod, solve_ranges
+from app.estimation.contract import STATUS, Estimate, RangeBatch, Survey
+from app.estimation.trilateration import RangeSolution, _RangingMethod, solve_ranges
 
 __all__ = ["DistanceFingerprintKnn", "DistanceFingerprintLocator", "Faul", "FaulEstimate", "FaulLocator"]
 
@@ -452,7 +452,7 @@ class Faul:
         sol = solve_ranges(self.anchor_positions_m_, distances, tag_height_m=tag_height_m,
                            dimension="2d", range_sigma_m=float(self.range_sigma_m))
         xy = sol.position_m[:, :2].copy()
-        xy[sol.status != SolveStatus.OK] = np.nan
+        xy[sol.status != STATUS.OK] = np.nan
         return xy
 
     def add_fingerprints(self, distances_m: np.ndarray, zones: np.ndarray) -> None:
@@ -626,9 +626,9 @@ class Faul:
                                 range_sigma_m=float(self.range_sigma_m),
                                 max_iterations=_MAX_ITERATIONS)
         status = solution.status.copy()
-        status[used.sum(axis=1) < 3] = SolveStatus.TOO_FEW_RANGES
+        status[used.sum(axis=1) < 3] = STATUS.TOO_FEW_RANGES
         position = solution.position_m.copy()
-        position[status != SolveStatus.OK] = np.nan
+        position[status != STATUS.OK] = np.nan
         return FaulEstimate(
             position_m=position,
             zone_index=zone,
@@ -695,13 +695,13 @@ class DistanceFingerprintKnn:
         Dt, Mt = np.where(measured, d, 0.0), measured.astype(float)
         block = self._block
         position = np.full((n, 2), np.nan)
-        status = np.full(n, SolveStatus.TOO_FEW_RANGES, dtype=np.int8)
+        status = np.full(n, STATUS.TOO_FEW_RANGES, dtype=np.int8)
         for sl in block.chunks(n):
             delta2, _ = _common_distance_sq(Dt[sl], Mt[sl], block.D, block.M, block.D_sq)
             nn, d2 = _k_nearest(delta2, k)
             ok = np.isfinite(d2).all(axis=1)
             position[sl] = np.where(ok[:, None], self.positions_m_[nn].mean(axis=1), np.nan)
-            status[sl] = np.where(ok, SolveStatus.OK, SolveStatus.TOO_FEW_RANGES)
+            status[sl] = np.where(ok, STATUS.OK, STATUS.TOO_FEW_RANGES)
         return position, status
 
 
@@ -740,9 +740,9 @@ class FaulLocator(_RangingMethod):
         self._anchors(batch)  # checks the shape
         n, m = batch.ranges_m.shape
         if self.faul_ is None:
-            return Estimate.failed(n, m, SolveStatus.NOT_FITTED, label="faul")
+            return Estimate.failed(n, m, STATUS.NOT_FITTED, label="faul")
         estimate = self.faul_.predict(batch.ranges_m, tag_height_m=batch.tag_height_m)
-        ok = estimate.status == SolveStatus.OK
+        ok = estimate.status == STATUS.OK
         virtual = estimate.virtual_mask
         measured = estimate.used_mask & ~virtual
         outside = np.isfinite(batch.ranges_m) & ~estimate.used_mask
@@ -779,9 +779,9 @@ class DistanceFingerprintLocator(_RangingMethod):
         self._anchors(batch)
         n, m = batch.ranges_m.shape
         if self.knn_ is None:
-            return Estimate.failed(n, m, SolveStatus.NOT_FITTED, label="uwb_fp")
+            return Estimate.failed(n, m, STATUS.NOT_FITTED, label="uwb_fp")
         xy, status = self.knn_.predict(np.nan_to_num(batch.ranges_m, nan=0.0))
-        ok = status == SolveStatus.OK
+        ok = status == STATUS.OK
         valid = np.isfinite(batch.ranges_m)
         return Estimate(position_m=np.column_stack([xy, np.full(n, np.nan)]), covariance_m2=np.full((n, 2, 2), np.nan),
                         status=status.astype(np.int8), method=np.full(n, "uwb_fp", dtype=object),

@@ -29,7 +29,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from app.estimation.contract import SolveStatus
+from app.estimation.contract import STATUS
 
 __all__ = ["DECISIVE_CHI2", "MAX_SPREAD_RATIO", "MirrorCheck", "check_mirror"]
 
@@ -98,7 +98,7 @@ def check_mirror(anchor_positions_m: np.ndarray, ranges_m: np.ndarray, weights: 
     branch_cov = sol.covariance_m2[:, :2, :2].copy()
     used = (weights > 0) & np.isfinite(ranges_m)
     c, v, ratio = _principal_line(anchor_positions_m[:, :2], used)
-    todo = np.flatnonzero((sol.status == SolveStatus.OK) & (sol.dimension == 2) & (ratio < MAX_SPREAD_RATIO)
+    todo = np.flatnonzero((sol.status == STATUS.OK) & (sol.dimension == 2) & (ratio < MAX_SPREAD_RATIO)
                           & (used.sum(axis=1) >= 3))
     if not todo.size:
         return MirrorCheck(sol, ambiguous, other, branch_cov)
@@ -131,7 +131,7 @@ def check_mirror(anchor_positions_m: np.ndarray, ranges_m: np.ndarray, weights: 
         ranging_cov = ranging_cov - _height_error_covariance(
             anchor_positions_m, p, used[todo], np.where(used[todo], w, 0.0), np.asarray(tag_height_sigma_m)[todo])
     acc = np.sqrt(np.maximum(ranging_cov[:, 0, 0] + ranging_cov[:, 1, 1], 0.0))
-    distinct = (alt.status == SolveStatus.OK) & (sep > np.maximum(3.0 * acc, 0.05))
+    distinct = (alt.status == STATUS.OK) & (sep > np.maximum(3.0 * acc, 0.05))
     swap = distinct & (ss_alt < ss_fix)
     delta = np.abs(ss_alt - ss_fix) / range_sigma_m**2
     amb = distinct & (delta < DECISIVE_CHI2)

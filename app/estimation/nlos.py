@@ -29,11 +29,10 @@ import numpy as np
 
 from app.estimation.checks import as_anchors, as_ranges, check_positive
 from app.estimation.consensus import consistent_ranges
-from app.estimation.contract import Estimate, RangeBatch
+from app.estimation.contract import STATUS, Estimate, RangeBatch
 from app.estimation.mirror import check_mirror
 from app.estimation.trilateration import (
     RangeSolution,
-    SolveStatus,
     _RangingMethod,
     estimate_from_solution,
     solve_ranges,
@@ -126,7 +125,7 @@ def _normalised_rms(sol: RangeSolution, range_sigma_m: float) -> np.ndarray:
     dof = n_r - 2
     with np.errstate(divide="ignore", invalid="ignore"):
         out = np.where(dof > 0, np.sqrt(ss / np.maximum(dof, 1)) / range_sigma_m, 0.0)
-    return np.where(sol.status == SolveStatus.OK, out, np.inf)
+    return np.where(sol.status == STATUS.OK, out, np.inf)
 
 
 def nlos_from_residuals(
@@ -328,14 +327,14 @@ def locate_uwb(
         np.asarray(tag_height_sigma_m, dtype=float), (n,))
     full = solve_ranges(anchors, ranges, tag_height_m=height, dimension=dimension, range_sigma_m=range_sigma_m,
                         loss=loss, tag_height_sigma_m=spread)
-    fine = (full.status == SolveStatus.OK) | (full.status == SolveStatus.NOT_CONVERGED)
+    fine = (full.status == STATUS.OK) | (full.status == STATUS.NOT_CONVERGED)
 
     # Wild ranges first (app.estimation.consensus): a range tens of metres off is no NLOS
     # excess to down-weight, and a fit pulled by it leaves the residual screen nothing to
     # start from. Ranges outside the consistent subset are dropped (and reported NLOS).
     consensus = consistent_ranges(anchors, ranges, tag_height_m=height,
                                   position_m=np.where(fine[:, None], full.position_m, np.nan),
-                                  converged_mask=full.status == SolveStatus.OK)
+                                  converged_mask=full.status == STATUS.OK)
     wild = valid & ~consensus.used_mask
     valid = valid & consensus.used_mask
     ranges = np.where(valid, ranges, np.nan)
@@ -379,7 +378,7 @@ def locate_uwb(
         ))
     if consensus.inconsistent.any():
         status = solution.status.copy()
-        status[consensus.inconsistent] = SolveStatus.INCONSISTENT_RANGES
+        status[consensus.inconsistent] = STATUS.INCONSISTENT_RANGES
         solution = replace(solution, status=status)
     mirror = check_mirror(anchors, solve_with, weights, solution, tag_height_m=height,
                           range_sigma_m=range_sigma_m, loss=loss, tag_height_sigma_m=tag_height_sigma_m)

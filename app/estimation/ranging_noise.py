@@ -223,12 +223,12 @@ def redundant_residuals(anchor_positions_m: np.ndarray, ranges_m: np.ndarray, *,
 
 
 def _fit_residuals(anchors: np.ndarray, r: np.ndarray, height: np.ndarray, spread=None) -> np.ndarray:
-    from app.estimation.contract import SolveStatus
+    from app.estimation.contract import STATUS
     from app.estimation.trilateration import solve_ranges
 
     sol = solve_ranges(anchors, r, tag_height_m=height, dimension="2d" if spread is None else "auto",
                        tag_height_sigma_m=spread)
-    ok = sol.status == SolveStatus.OK
+    ok = sol.status == STATUS.OK
     z = normalised_residuals(anchors, r[ok], sol.position_m[ok], np.isfinite(r[ok]), sol.dimension[ok] == 3)
     return z[np.isfinite(z)]
 

@@ -54,7 +54,8 @@ import math
 import numpy as np
 from scipy.stats import chi2
 
-from app.estimation.trilateration import SolveStatus, solve_ranges
+from app.estimation.contract import STATUS
+from app.estimation.trilateration import solve_ranges
 
 __all__ = ["TrackerSettings", "TrackUpdate", "PositionTracker", "HEIGHT_WALK_M2_PER_S", "height_filter",
            "height_step"]
@@ -695,7 +696,7 @@ class PositionTracker:
             anchors, ranges, weights=(sigma_ref / sig)[None, :] ** 2,
             tag_height_m=entries[-1][4], dimension="2d", range_sigma_m=sigma_ref,
         )
-        if sol.status[0] != SolveStatus.OK:
+        if sol.status[0] != STATUS.OK:
             return False  # e.g. collinear anchors: wait for more
         span = t_last - entries[0][0]
         # The tag moved while the ranges were taken: widen the fix by speed x span.

@@ -29,7 +29,7 @@ from typing import Literal
 
 import numpy as np
 
-from app.estimation.contract import Estimate, RangeBatch, SolveStatus, Survey
+from app.estimation.contract import STATUS, Estimate, RangeBatch, SolveStatus, Survey
 from app.estimation.checks import as_anchors as _as_anchors
 from app.estimation.checks import as_per_report as _as_per_report
 from app.estimation.checks import as_ranges as _as_ranges
@@ -116,12 +116,12 @@ class RangeSolution:
     def accuracy_m(self) -> np.ndarray:
         """(n,) 1-sigma horizontal radius (DRMS) ``sqrt(cov_xx + cov_yy)``; NaN unless OK."""
         drms = np.sqrt(self.covariance_m2[:, 0, 0] + self.covariance_m2[:, 1, 1])
-        return np.where(self.status == SolveStatus.OK, drms, np.nan)
+        return np.where(self.status == STATUS.OK, drms, np.nan)
 
     @property
     def ok(self) -> np.ndarray:
         """(n,) bool, status == OK."""
-        return self.status == SolveStatus.OK
+        return self.status == STATUS.OK
 
     def take(self, rows) -> RangeSolution:
         """The rows ``rows`` (indices or a boolean mask)."""
@@ -213,6 +213,9 @@ def _solve_sym3(S, g) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         )
 
 
+_add_reduce = np.add.reduce
+
+
 def _sum0(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """sum over anchors (axis 0) of a * b, (m, n) -> (n,), without the product temporary.
 
@@ -221,7 +224,7 @@ def _sum0(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     then adds the products in another order).
     """
     if a.shape[1] == 1:
-        return np.sum(a * b, axis=0)
+        return _add_reduce(a * b, axis=0)  # np.sum's own reduction, without its Python wrapper
     return np.einsum("ij,ij->j", a, b)
 
 
@@ -272,8 +275,8 @@ def _geometry_status(anchors: np.ndarray, used: np.ndarray, three_d: np.ndarray)
     """(n,) int8 status from range counts and anchor collinearity (before any solve)."""
     n_used = used.sum(axis=1)
     status = np.zeros(used.shape[0], dtype=np.int8)
-    status[n_used < np.where(three_d, 4, 3)] = SolveStatus.TOO_FEW_RANGES
-    check = status == SolveStatus.OK
+    status[n_used < np.where(three_d, 4, 3)] = STATUS.TOO_FEW_RANGES
+    check = status == STATUS.OK
     degenerate = np.zeros_like(check)
     two = check & ~three_d
     if two.any():
@@ -281,7 +284,7 @@ def _geometry_status(anchors: np.ndarray, used: np.ndarray, three_d: np.ndarray)
     three = check & three_d
     if three.any():
         degenerate[three] = _spread_ratio(anchors, used[three]) < _MIN_SPREAD_RATIO
-    status[degenerate] = SolveStatus.DEGENERATE_GEOMETRY
+    status[degenerate] = STATUS.DEGENERATE_GEOMETRY
     return status
 
 
@@ -378,7 +381,7 @@ def _llse_masked(
     n = ranges.shape[0]
     status = _geometry_status(anchors, used, three_d) if status is None else status.copy()
     position = np.full((n, 3), np.nan)
-    todo = status == SolveStatus.OK
+    todo = status == STATUS.OK
     two = todo & ~three_d
     if two.any():
         sel = _select(two)
@@ -392,14 +395,14 @@ def _llse_masked(
             z = tag_height[sel]
         xy, cond = _llse_solve(anchors[:, :2], h, ranges[sel], used[sel])
         position[sel] = np.column_stack([xy, z])
-        status[np.flatnonzero(two)[~(cond < _MAX_CONDITION)]] = SolveStatus.DEGENERATE_GEOMETRY
+        status[np.flatnonzero(two)[~(cond < _MAX_CONDITION)]] = STATUS.DEGENERATE_GEOMETRY
     three = todo & three_d
     if three.any():
         sel = _select(three)
         xyz, cond = _llse_solve(anchors, ranges[sel], ranges[sel], used[sel])
         position[sel] = xyz
-        status[np.flatnonzero(three)[~(cond < _MAX_CONDITION)]] = SolveStatus.DEGENERATE_GEOMETRY
-    position[status != SolveStatus.OK] = np.nan
+        status[np.flatnonzero(three)[~(cond < _MAX_CONDITION)]] = STATUS.DEGENERATE_GEOMETRY
+    position[status != STATUS.OK] = np.nan
     return position, status
 
 
@@ -854,7 +857,7 @@ def solve_ranges(
         solved, three_d = _by_height(anchors, ranges, used, w, d, height, height_sigma, solved, three_d,
                                      n_ranges, loss, scale, sigma, max_iterations, tol, covariance == "posterior")
     position, cov, status_out, gdop, rms, n_iter, factor = solved
-    fine = (status_out == SolveStatus.OK) | (status_out == SolveStatus.NOT_CONVERGED)
+    fine = (status_out == STATUS.OK) | (status_out == STATUS.NOT_CONVERGED)
     z_sigma = np.where(three_d, np.sqrt(np.maximum(cov[:, 2, 2], 0.0)),
                        np.nan if height_sigma is None else height_sigma)
     z_sigma[~fine] = np.nan
@@ -893,7 +896,7 @@ def _solve_rows(anchors, ranges, used, w, d, height, p0, three_d, status, n_rang
     n_iter = np.zeros(n, dtype=np.int64)
     status_out = status.copy()
     anc = tuple(np.ascontiguousarray(anchors[:, i : i + 1]) for i in range(3))  # (m, 1)
-    ok = status == SolveStatus.OK
+    ok = status == STATUS.OK
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         for three in (False, True):
             rows_all = np.flatnonzero(ok & (three_d == three))
@@ -966,7 +969,7 @@ def _by_height(anchors, ranges, used, w, d, height, height_sigma, solved, three_
     from app.estimation.mirror import MAX_SPREAD_RATIO
 
     position, cov, status, gdop, rms, n_iter, factor = (a.copy() for a in solved)
-    ok = (status == SolveStatus.OK) & (n_ranges >= 4) & (height_sigma > 0)
+    ok = (status == STATUS.OK) & (n_ranges >= 4) & (height_sigma > 0)
     rows = np.flatnonzero(ok)
     if not rows.size:
         return solved, three_d
@@ -995,7 +998,7 @@ def _by_height(anchors, ranges, used, w, d, height, height_sigma, solved, three_
         p3[flip, 2] = 2 * plane[flip] - p3[flip, 2]
         c3[flip, 0:2, 2] *= -1
         c3[flip, 2, 0:2] *= -1
-    keep = (s3 == SolveStatus.OK) & (np.sqrt(np.maximum(c3[:, 2, 2], 0.0)) < height_sigma[rows])
+    keep = (s3 == STATUS.OK) & (np.sqrt(np.maximum(c3[:, 2, 2], 0.0)) < height_sigma[rows])
     take = rows[keep]
     for full, part in zip((position, cov, status, gdop, rms, n_iter, factor), out):
         full[take] = part[keep]
@@ -1092,10 +1095,10 @@ def _finish(px, py, pz, ev, wT, three, converged, n_ranges, n_iter, sigma, poste
         cond = _cond2(H[0], H[1], H[3])
         zero = np.zeros(c)
         H = (H[0], H[1], zero, H[3], zero, zero)
-    status = np.full(c, SolveStatus.OK, dtype=np.int8)
-    status[~(cond <= _MAX_CONDITION)] = SolveStatus.DEGENERATE_GEOMETRY
-    status[(status == SolveStatus.OK) & ~converged] = SolveStatus.NOT_CONVERGED
-    solved = (status == SolveStatus.OK) | (status == SolveStatus.NOT_CONVERGED)
+    status = np.full(c, STATUS.OK, dtype=np.int8)
+    status[~(cond <= _MAX_CONDITION)] = STATUS.DEGENERATE_GEOMETRY
+    status[(status == STATUS.OK) & ~converged] = STATUS.NOT_CONVERGED
+    solved = (status == STATUS.OK) | (status == STATUS.NOT_CONVERGED)
 
     r2 = ev.r**2
     if posterior:
@@ -1283,7 +1286,7 @@ def estimate_from_solution(sol: RangeSolution, used_mask: np.ndarray, nlos_mask:
                            *, los_only: np.ndarray | None = None, quality: dict | None = None,
                            extra_quality: dict | None = None) -> Estimate:
     """A :class:`RangeSolution` in the core's one result shape (NOT_CONVERGED rows fail)."""
-    ok = sol.status == SolveStatus.OK
+    ok = sol.status == STATUS.OK
     position = np.where(ok[:, None], sol.position_m, np.nan)
     covariance = np.where(ok[:, None, None], sol.covariance_m2[:, :2, :2], np.nan)
     n = ok.size
@@ -1365,7 +1368,7 @@ def _resolve_on_consensus(anchors, batch: RangeBatch, sol: RangeSolution, consen
         sol = _put_rows(sol, redo, sub)
     if consensus.inconsistent.any():
         status = sol.status.copy()
-        status[consensus.inconsistent] = SolveStatus.INCONSISTENT_RANGES
+        status[consensus.inconsistent] = STATUS.INCONSISTENT_RANGES
         sol = _replace(sol, status=status)
     return sol, valid & consensus.used_mask
 
@@ -1411,9 +1414,9 @@ class LinearLeastSquares(_RangingMethod):
         if redo.size:
             position[redo], status[redo] = llse(anchors, np.where(consensus.used_mask[redo], ranges[redo], np.nan),
                                                 tag_height_m=batch.tag_height_m[redo])
-        status[consensus.inconsistent] = SolveStatus.INCONSISTENT_RANGES
+        status[consensus.inconsistent] = STATUS.INCONSISTENT_RANGES
         valid = np.isfinite(ranges) & consensus.used_mask
-        ok = status == SolveStatus.OK
+        ok = status == STATUS.OK
         position[~ok] = np.nan
         sigma = crlb_rmse_2d(anchors, np.where(ok[:, None], position, 0.0), range_sigma_m=sigma, mask=valid)
         covariance = np.where(ok[:, None, None], isotropic_covariance(sigma), np.nan)
@@ -1439,6 +1442,6 @@ class WeightedCentroid(_RangingMethod):
         position[:, 2] = np.nan
         n = ok.size
         return Estimate(position_m=position, covariance_m2=np.full((n, 2, 2), np.nan),
-                        status=np.where(ok, SolveStatus.OK, SolveStatus.TOO_FEW_RANGES).astype(np.int8),
+                        status=np.where(ok, STATUS.OK, STATUS.TOO_FEW_RANGES).astype(np.int8),
                         method=np.full(n, "wce", dtype=object), used_mask=valid, nlos_mask=np.zeros_like(valid),
                         los_only=np.zeros(n, dtype=bool))

@@ -49,7 +49,7 @@ import numpy as np
 from scipy import sparse
 
 from app.estimation.checks import as_rss
-from app.estimation.contract import Estimate, ScanBatch, SolveStatus, Survey
+from app.estimation.contract import STATUS, Estimate, ScanBatch, Survey
 
 __all__ = [
     "DEFAULT_SELECTION_GRID",
@@ -1222,7 +1222,7 @@ class WifiLocator:
         rss = as_rss(batch.rss_dbm, self.n_aps_)
         n, a = rss.shape
         if self.knn_ is None:
-            return Estimate.failed(n, a, SolveStatus.NOT_FITTED, label="wifi")
+            return Estimate.failed(n, a, STATUS.NOT_FITTED, label="wifi")
         estimate = self.knn_.predict(rss)
         ok = estimate.status == 0
         heard = np.isfinite(rss)
@@ -1230,7 +1230,7 @@ class WifiLocator:
         return Estimate(
             position_m=np.where(ok[:, None], position, np.nan),
             covariance_m2=np.where(ok[:, None, None], isotropic_covariance(estimate.accuracy_m), np.nan),
-            status=np.where(ok, SolveStatus.OK, SolveStatus.NO_SIGNAL).astype(np.int8),
+            status=np.where(ok, STATUS.OK, STATUS.NO_SIGNAL).astype(np.int8),
             method=np.full(n, "wifi", dtype=object), used_mask=heard & ok[:, None], nlos_mask=np.zeros_like(heard),
             los_only=np.zeros(n, dtype=bool), floor=np.where(ok, estimate.floor, None).astype(object),
             quality={"aps_heard": heard.sum(axis=1).astype(float)},

@@ -27,7 +27,7 @@ from typing import NamedTuple
 import numpy as np
 
 from app.estimation.checks import as_rss
-from app.estimation.contract import Estimate, ScanBatch, SolveStatus, Survey
+from app.estimation.contract import STATUS, Estimate, ScanBatch, Survey
 from app.estimation.wifi import WifiKnn, represent_rss
 
 __all__ = [
@@ -591,7 +591,7 @@ class RpLocator:
         rss = as_rss(batch.rss_dbm, self.n_aps_)
         n, a = rss.shape
         if self.classifier_ is None:
-            return Estimate.failed(n, a, SolveStatus.NOT_FITTED, label="wifi")
+            return Estimate.failed(n, a, STATUS.NOT_FITTED, label="wifi")
         heard = np.isfinite(rss)
         ok = heard.any(axis=1)
         prediction = self.classifier_.predict_rp(rss)
@@ -603,7 +603,7 @@ class RpLocator:
         return Estimate(
             position_m=np.where(ok[:, None], position, np.nan),
             covariance_m2=np.where(ok[:, None, None], isotropic_covariance(sigma), np.nan),
-            status=np.where(ok, SolveStatus.OK, SolveStatus.NO_SIGNAL).astype(np.int8),
+            status=np.where(ok, STATUS.OK, STATUS.NO_SIGNAL).astype(np.int8),
             method=np.full(n, "wifi", dtype=object), used_mask=heard, nlos_mask=np.zeros_like(heard),
             los_only=np.zeros(n, dtype=bool), floor=np.where(ok, prediction.floor, None).astype(object),
             quality={"rp_id": np.array([str(r) for r in rp.tolist()], dtype=object),

@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.estimation.contract import Estimate, RangeBatch, ScanBatch, SolveStatus
+from app.estimation.contract import STATUS, Estimate, RangeBatch, ScanBatch, SolveStatus
 from app.estimation.fusion import fuse_positions
 from app.estimation.geometry import distance_to_polygon_m
 from app.estimation.los_classifiers import DiagnosticsClassifier, NlosBiasModel, WindowStatisticsSvm
@@ -46,7 +46,7 @@ from app.estimation.methods import ESTIMATORS, METHODS, NLOS_CLASSIFIERS, build
 from app.estimation.nlos import DEFAULT_POWER_THRESHOLD_DB, nlos_from_power
 from app.estimation.nlos_calibration import PowerThresholdCalibration, SiteDiagnosticsClassifier, SiteScaleCalibration
 from app.estimation.ranging_noise import RangingNoise, fix_residuals
-from app.estimation.tracking import HEIGHT_WALK_M2_PER_S, PositionTracker, TrackerSettings, height_step
+from app.estimation.tracking import HEIGHT_WALK_M2_PER_S, PositionTracker, TrackerSettings
 from app.locating.reports import Fix, Report, UwbReport, WifiScanReport, ZoneEvent
 from app.locating.site_model import FloorModel, SiteModel
 
@@ -58,7 +58,7 @@ SUPERSEDED = "uwb_preferred"
 NOT_SCORED = frozenset({EXCLUDED_UWB, EXCLUDED_WIFI, SUPERSEDED})
 _ANCHOR_ID, _DISTANCE = attrgetter("anchor_id"), attrgetter("distance_m")
 _RX, _FP = attrgetter("rx_power_dbm"), attrgetter("fp_power_dbm")
-REASONS = {SolveStatus.NO_SIGNAL: "no_ap_in_common", SolveStatus.NOT_FITTED: "no_survey_model"}
+REASONS = {STATUS.NO_SIGNAL: "no_ap_in_common", STATUS.NOT_FITTED: "no_survey_model"}
 
 
 @dataclass(frozen=True)
@@ -642,7 +642,7 @@ class MethodEngine:
             if whole:
                 return part, part_screened
             if est is None:
-                est = Estimate.failed(members.size, inputs.ranges_m.shape[1], SolveStatus.TOO_FEW_RANGES)
+                est = Estimate.failed(members.size, inputs.ranges_m.shape[1], STATUS.TOO_FEW_RANGES)
                 screened = np.zeros(members.size, dtype=bool)
             est = est.where(pick, part)
             screened[pick] = part_screened
@@ -876,7 +876,7 @@ class MethodEngine:
             if ESTIMATORS[name].cls.screens_los:
                 screened[todo] = sub.ok
         if est is None:
-            est = Estimate.failed(inputs.n, inputs.ranges_m.shape[1], SolveStatus.NOT_FITTED, label=self.spec.uwb[-1])
+            est = Estimate.failed(inputs.n, inputs.ranges_m.shape[1], STATUS.NOT_FITTED, label=self.spec.uwb[-1])
         return est, screened
 
     def _windows(self, svm, model: SiteModel, floor: FloorModel, reports: list[UwbReport], ranges_m: np.ndarray,
@@ -918,7 +918,7 @@ class MethodEngine:
             return
         estimator = self._estimator(model, name, None)
         if estimator is None:
-            rows.fail(index, REASONS[SolveStatus.NOT_FITTED])
+            rows.fail(index, REASONS[STATUS.NOT_FITTED])
             return
         batch = [reports[i] for i in index.tolist()]
         flat = [(k, bssid, v) for k, report in enumerate(batch) for bssid, v in report.rss_dbm.items()]

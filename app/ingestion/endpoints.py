@@ -42,8 +42,8 @@ async def _ingest(request: Request, model, kind: str) -> JSONResponse:
     if result.duplicates:
         metrics.reports_duplicate.labels(kind, "http").inc(result.duplicates)
     await services.dispatch(result.reports)
-    return JSONResponse(status_code=202, content={"accepted": result.accepted, "duplicates": result.duplicates,
-                                                  "ignored_aps": result.ignored_aps})
+    body = Accepted(accepted=result.accepted, duplicates=result.duplicates, ignored_aps=result.ignored_aps)
+    return JSONResponse(status_code=202, content=body.model_dump())
 
 
 @router.post("/uwb", status_code=202, response_model=Accepted, responses=ANSWERS,

@@ -46,7 +46,7 @@ from app.estimation.methods import ESTIMATORS, METHODS, NLOS_CLASSIFIERS, build
 from app.estimation.nlos import DEFAULT_POWER_THRESHOLD_DB, nlos_from_power
 from app.estimation.nlos_calibration import PowerThresholdCalibration, SiteDiagnosticsClassifier, SiteScaleCalibration
 from app.estimation.ranging_noise import RangingNoise, fix_residuals
-from app.estimation.tracking import HEIGHT_WALK_M2_PER_S, PositionTracker, TrackerSettings
+from app.estimation.tracking import HEIGHT_WALK_M2_PER_S, PositionTracker, TrackerSettings, height_step
 from app.locating.reports import Fix, Report, UwbReport, WifiScanReport, ZoneEvent
 from app.locating.site_model import FloorModel, SiteModel
 
@@ -619,8 +619,8 @@ class MethodEngine:
         rows; ``inputs`` the segment's arrays. ``occurrence`` gives each report's round
         (:func:`_height_rounds`): a report whose prior its tag's earlier reports in the batch
         may change waits for the round after theirs; before round r > 0, its reports'
-        tracked heights are read again. Each
-        round's fixes feed the tags' heights (:meth:`_feed_heights`). ``heights`` and
+        tracked heights are read again. Each round's fixes feed the tags' heights
+        (:meth:`_feed_heights`). ``heights`` and
         ``height_sigmas`` (of the whole batch) are updated in place to what each report was
         located with. A batch where every tag appears once is one round."""
         occ = occurrence[members]
@@ -806,7 +806,7 @@ class MethodEngine:
         if not tracked or not which.size:
             return
         default_var = self.settings.default_tag_height_sigma_m ** 2
-        q, get = HEIGHT_WALK_M2_PER_S, tracked.get
+        get = tracked.get
         rows, zs, sigmas = [], [], []
         for k in which.tolist():
             report = batch[k]
@@ -814,8 +814,7 @@ class MethodEngine:
             if height is None:
                 continue
             z, var, t = height
-            dt = report.timestamp_s - t
-            var += q * (dt if dt > 0.0 else 0.0)  # height_step's prediction
+            z, var = height_step(z, var, report.timestamp_s - t)
             if var < default_var:
                 rows.append(k)
                 zs.append(z)
@@ -837,23 +836,17 @@ class MethodEngine:
         with np.errstate(invalid="ignore"):
             seen = np.flatnonzero(~given[members] & rows.ok[index] & np.isfinite(zs) & (zs < height_sigmas))
         tracked = self._tag_heights
-        q, get = HEIGHT_WALK_M2_PER_S, tracked.get
+        get = tracked.get
         for k, z_obs, s in zip(members[seen].tolist(), rows.z[index[seen]].tolist(), zs[seen].tolist()):
             report = batch[k]
-            tag_id, t_s, r2 = report.tag_id, report.timestamp_s, s * s
+            tag_id, t_s = report.tag_id, report.timestamp_s
             height = get(tag_id)
             if height is None:
-                tracked[tag_id] = (z_obs, r2, t_s)
+                tracked[tag_id] = (z_obs, s * s, t_s)
                 continue
             z, var, t = height
             if t_s >= t:
-                # tracking.height_step with an observation, inline (the same operations)
-                P = var + q * (t_s - t)
-                if P != P or P == float("inf"):
-                    tracked[tag_id] = (z_obs, r2, t_s)
-                else:
-                    K = P / (P + r2)
-                    tracked[tag_id] = (z + K * (z_obs - z), (1.0 - K) * P, t_s)
+                tracked[tag_id] = (*height_step(z, var, t_s - t, z_obs, s * s), t_s)
 
     def _chain(self, model: SiteModel, floor_id: str, inputs: RangeBatch, *,
                raw_ranges: np.ndarray) -> tuple[Estimate, np.ndarray]:
